@@ -1,0 +1,22 @@
+//! Readers and writers for matfusion: TUM RGB-D folders, ICL-NUIM / Redwood folders and `.log` trajectories,
+//! TUM trajectory files, PLY point clouds and meshes with material labels, label PNGs.
+//!
+//! Every error names the file (and line, for text files). Every writer is atomic: it writes a temporary file beside
+//! the target and renames it, so a failure never leaves a half-written output.
+#![deny(missing_docs)]
+
+pub mod associate;
+pub mod atomic;
+pub mod camera_file;
+pub mod dataset;
+pub mod icl;
+pub mod images;
+pub mod labels;
+pub mod ply;
+pub mod tum;
+pub mod tum_trajectory;
+
+pub use dataset::{open_dataset, Dataset, DatasetConfig};
+pub use icl::IclDataset;
+pub use tum::TumDataset;
+pub use tum_trajectory::{read_tum_trajectory, write_tum_trajectory};

@@ -1,0 +1,18 @@
+//! Helpers shared by the integration tests.
+#![allow(dead_code)]
+
+use std::path::PathBuf;
+
+/// `../shared/data/<name>` relative to the workspace root. Under CI (`CI=true`) missing data fails the test loudly;
+/// elsewhere the test is skipped with a message.
+pub fn shared_data(name: &str) -> Option<PathBuf> {
+    let dir = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../../shared/data").join(name);
+    if dir.is_dir() {
+        return Some(dir);
+    }
+    if std::env::var("CI").is_ok_and(|v| v == "true") {
+        panic!("shared data {} is missing under CI", dir.display());
+    }
+    eprintln!("skipping: {} not found", dir.display());
+    None
+}
