@@ -1,1 +1,55 @@
-fn main() {}
+//! `matfusion`: RGB-D SLAM, material segmentation and semantic 3D mapping from the command line.
+
+mod commands;
+
+use std::process::ExitCode;
+
+use clap::{Parser, Subcommand};
+
+/// Exit code for any failure caused by the input (missing or malformed files, bad arguments).
+const EXIT_BAD_INPUT: u8 = 2;
+
+#[derive(Parser)]
+#[command(name = "matfusion", version, about = "Camera trajectory, dense 3D map and surface materials from RGB-D")]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Describe an RGB-D dataset folder (TUM or ICL-NUIM layout): frames, intrinsics, depth validity, ground truth.
+    Info(commands::info::Args),
+    /// Trajectory error of an estimate against ground truth (both TUM format): ATE RMSE and RPE, as evo computes them.
+    EvalTraj(commands::eval_traj::Args),
+    /// Segmentation scores of predicted label PNGs against ground-truth label PNGs matched by file name.
+    EvalSeg(commands::eval_seg::Args),
+}
+
+fn main() -> ExitCode {
+    tracing_subscriber::fmt()
+        .with_env_filter(tracing_subscriber::EnvFilter::try_from_env("MATFUSION_LOG").unwrap_or_else(|_| "warn".into()))
+        .with_writer(std::io::stderr)
+        .init();
+    let cli = match Cli::try_parse() {
+        Ok(cli) => cli,
+        Err(e) => {
+            let code = if e.use_stderr() { EXIT_BAD_INPUT } else { 0 };
+            let _ = e.print();
+            return ExitCode::from(code);
+        }
+    };
+    let result = match cli.command {
+        Command::Info(args) => commands::info::run(&args),
+        Command::EvalTraj(args) => commands::eval_traj::run(&args),
+        Command::EvalSeg(args) => commands::eval_seg::run(&args),
+    };
+    match result {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            // One line: the chain of causes joined, never a backtrace.
+            eprintln!("error: {e:#}");
+            ExitCode::from(EXIT_BAD_INPUT)
+        }
+    }
+}

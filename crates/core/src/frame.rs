@@ -46,7 +46,8 @@ impl DepthImage {
     pub fn to_metres(&self) -> Image<f32> {
         let inv = 1.0 / self.scale;
         let data = self.raw.data().iter().map(|&v| v as f32 * inv).collect();
-        Image::from_vec(self.width(), self.height(), 1, data).expect("same size as the raw image") // invariant
+        Image::from_vec(self.width(), self.height(), 1, data).expect("same size as the raw image")
+        // invariant
     }
 
     /// Fraction of pixels with a measurement.
@@ -95,11 +96,7 @@ impl RgbdFrame {
         if colour.channels() != 3 {
             return Err(Error::Invalid(format!("frame {index}: colour must have 3 channels")));
         }
-        let sizes = [
-            (colour.width(), colour.height()),
-            (depth.width(), depth.height()),
-            (camera.width, camera.height),
-        ];
+        let sizes = [(colour.width(), colour.height()), (depth.width(), depth.height()), (camera.width, camera.height)];
         if sizes[0] != sizes[1] || sizes[0] != sizes[2] {
             return Err(Error::Invalid(format!(
                 "frame {index}: colour {}x{}, depth {}x{} and camera {}x{} differ in size",

@@ -195,8 +195,7 @@ mod tests {
             assert_ne!(a.colour(), UNKNOWN_COLOUR, "{a} drawn like unknown");
             for b in Material::ALL {
                 if a < b {
-                    let d: i32 =
-                        a.colour().iter().zip(b.colour()).map(|(&x, y)| (x as i32 - y as i32).abs()).sum();
+                    let d: i32 = a.colour().iter().zip(b.colour()).map(|(&x, y)| (x as i32 - y as i32).abs()).sum();
                     assert!(d >= 60, "{a} and {b} colours too close ({d})");
                 }
             }

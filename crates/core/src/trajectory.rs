@@ -51,9 +51,7 @@ impl Trajectory {
         candidates
             .into_iter()
             .flatten()
-            .min_by(|&a, &b| {
-                (self.poses[a].timestamp - t).abs().total_cmp(&(self.poses[b].timestamp - t).abs())
-            })
+            .min_by(|&a, &b| (self.poses[a].timestamp - t).abs().total_cmp(&(self.poses[b].timestamp - t).abs()))
             .filter(|&j| (self.poses[j].timestamp - t).abs() <= max_diff)
     }
 

@@ -129,10 +129,7 @@ impl ConfusionMatrix {
             pixel_accuracy: correct as f64 / total as f64,
             mean_accuracy: present.iter().map(|&i| self.count(i, i) as f64 / truth[i] as f64).sum::<f64>() / n,
             mean_iou: present.iter().map(|&i| iou[i].unwrap_or(0.0)).sum::<f64>() / n,
-            frequency_weighted_iou: present
-                .iter()
-                .map(|&i| truth[i] as f64 * iou[i].unwrap_or(0.0))
-                .sum::<f64>()
+            frequency_weighted_iou: present.iter().map(|&i| truth[i] as f64 * iou[i].unwrap_or(0.0)).sum::<f64>()
                 / total as f64,
             pixels: total,
         }

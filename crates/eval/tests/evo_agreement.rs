@@ -68,8 +68,18 @@ fn ate_and_rpe_equal_evo_printed_values() {
         let (pairs, ate, rpe_t, rpe_r) = ours(&dir, case);
         assert_eq!(pairs, case.pairs, "{}", case.est);
         assert!((ate - case.ate_rmse_m).abs() <= 5e-7, "{}: ATE {ate} vs evo {}", case.est, case.ate_rmse_m);
-        assert!((rpe_t - case.rpe_trans_rmse_m).abs() <= 5e-7, "{}: RPE {rpe_t} vs {}", case.est, case.rpe_trans_rmse_m);
-        assert!((rpe_r - case.rpe_rot_rmse_deg).abs() <= 5e-7, "{}: RPE {rpe_r}° vs {}", case.est, case.rpe_rot_rmse_deg);
+        assert!(
+            (rpe_t - case.rpe_trans_rmse_m).abs() <= 5e-7,
+            "{}: RPE {rpe_t} vs {}",
+            case.est,
+            case.rpe_trans_rmse_m
+        );
+        assert!(
+            (rpe_r - case.rpe_rot_rmse_deg).abs() <= 5e-7,
+            "{}: RPE {rpe_r}° vs {}",
+            case.est,
+            case.rpe_rot_rmse_deg
+        );
     }
 }
 
@@ -97,7 +107,8 @@ for rel in (metrics.PoseRelation.translation_part, metrics.PoseRelation.rotation
     out.append(rpe.get_statistic(metrics.StatisticsType.rmse))
 print(" ".join(repr(v) for v in out))
 "#;
-    let output = Command::new(python).arg("-c").arg(script).arg(dir.join(case.gt)).arg(dir.join(case.est)).output().ok()?;
+    let output =
+        Command::new(python).arg("-c").arg(script).arg(dir.join(case.gt)).arg(dir.join(case.est)).output().ok()?;
     assert!(output.status.success(), "evo failed: {}", String::from_utf8_lossy(&output.stderr));
     let v: Vec<f64> = String::from_utf8_lossy(&output.stdout).split_whitespace().map(|s| s.parse().unwrap()).collect();
     Some((v[0], v[1], v[2]))

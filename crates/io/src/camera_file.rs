@@ -53,12 +53,10 @@ impl Preset {
     /// The camera of this preset, 640×480.
     pub fn camera(self) -> PinholeCamera {
         match self {
-            Preset::TumFreiburg1 => PinholeCamera::new(640, 480, 517.3, 516.5, 318.6, 255.3).with_distortion(
-                Distortion { k1: 0.2624, k2: -0.9531, p1: -0.0054, p2: 0.0026, k3: 1.1633 },
-            ),
-            Preset::TumFreiburg2 => PinholeCamera::new(640, 480, 520.9, 521.0, 325.1, 249.7).with_distortion(
-                Distortion { k1: 0.2312, k2: -0.7849, p1: -0.0033, p2: -0.0001, k3: 0.9172 },
-            ),
+            Preset::TumFreiburg1 => PinholeCamera::new(640, 480, 517.3, 516.5, 318.6, 255.3)
+                .with_distortion(Distortion { k1: 0.2624, k2: -0.9531, p1: -0.0054, p2: 0.0026, k3: 1.1633 }),
+            Preset::TumFreiburg2 => PinholeCamera::new(640, 480, 520.9, 521.0, 325.1, 249.7)
+                .with_distortion(Distortion { k1: 0.2312, k2: -0.7849, p1: -0.0033, p2: -0.0001, k3: 0.9172 }),
             Preset::TumFreiburg3 => PinholeCamera::new(640, 480, 535.4, 539.2, 320.1, 247.6),
             // ICL-NUIM publishes fy = -480 for its renderer's flipped y axis; in its TUM/PNG releases images are
             // stored top-down, so the usable focal length is +480.

@@ -62,7 +62,7 @@ pub fn frames(dataset: &dyn Dataset) -> impl Iterator<Item = Result<RgbdFrame>> 
 /// (`color/` + `depth/`, or such a folder under `RGBD/`).
 pub fn open_dataset(path: &Path, config: &DatasetConfig) -> Result<Box<dyn Dataset>> {
     if !path.is_dir() {
-        return Err(Error::io(path, std::io::Error::new(std::io::ErrorKind::NotFound, "no such dataset folder")));
+        return Err(Error::format(path, "no such dataset folder"));
     }
     if path.join("rgb.txt").exists() || path.join("depth.txt").exists() {
         return Ok(Box::new(TumDataset::open(path, config)?));

@@ -52,7 +52,10 @@ pub fn read_log_trajectory(path: &Path) -> Result<Vec<LogPose>> {
                 m[(r, c)] = v;
             }
         }
-        poses.push(LogPose { frame, world_from_camera: pose_from_matrix(&m).map_err(|e| Error::parse(path, header_line, e))? });
+        poses.push(LogPose {
+            frame,
+            world_from_camera: pose_from_matrix(&m).map_err(|e| Error::parse(path, header_line, e))?,
+        });
     }
     Ok(poses)
 }
@@ -81,7 +84,9 @@ pub struct IclDataset {
 impl IclDataset {
     /// The folder that holds `color/` and `depth/`: `path` itself or its `RGBD/` subfolder.
     pub fn locate(path: &Path) -> Option<PathBuf> {
-        [path.to_path_buf(), path.join("RGBD")].into_iter().find(|p| p.join("color").is_dir() && p.join("depth").is_dir())
+        [path.to_path_buf(), path.join("RGBD")]
+            .into_iter()
+            .find(|p| p.join("color").is_dir() && p.join("depth").is_dir())
     }
 
     /// Opens `root` (the folder with `color/` and `depth/`). Pairs come from `rgbd.match` (`depth colour` per
@@ -95,7 +100,10 @@ impl IclDataset {
             Some(Trajectory::new(
                 poses
                     .into_iter()
-                    .map(|p| StampedPose { timestamp: p.frame as f64 / ICL_FRAME_RATE_HZ, world_from_camera: p.world_from_camera })
+                    .map(|p| StampedPose {
+                        timestamp: p.frame as f64 / ICL_FRAME_RATE_HZ,
+                        world_from_camera: p.world_from_camera,
+                    })
                     .collect(),
             ))
         } else {
@@ -190,7 +198,8 @@ impl Dataset for IclDataset {
             Error::Invalid(format!("{}: frame {index} out of range ({} frames)", self.root.display(), self.len()))
         })?;
         let t = self.timestamp(index);
-        let gt = self.ground_truth.as_ref().and_then(|g| g.nearest_index(t, 1e-6).map(|i| g.poses()[i].world_from_camera));
+        let gt =
+            self.ground_truth.as_ref().and_then(|g| g.nearest_index(t, 1e-6).map(|i| g.poses()[i].world_from_camera));
         assemble_frame(index, t, colour, depth, &self.camera, self.depth_scale, gt)
     }
 

@@ -27,10 +27,9 @@ pub fn read_depth_png(path: &Path) -> Result<Image<u16>> {
             let (w, h) = buf.dimensions();
             Image::from_vec(w, h, 1, buf.into_raw())
         }
-        other => Err(Error::format(
-            path,
-            format!("depth must be a 16-bit single-channel PNG, found {:?}", other.color()),
-        )),
+        other => {
+            Err(Error::format(path, format!("depth must be a 16-bit single-channel PNG, found {:?}", other.color())))
+        }
     }
 }
 

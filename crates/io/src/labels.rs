@@ -23,7 +23,8 @@ pub fn read_label_png(path: &Path) -> Result<Image<u8>> {
 /// Colours a label image with each material's display colour (unknown: black).
 pub fn colourise(labels: &Image<u8>) -> Image<u8> {
     let data = labels.data().iter().flat_map(|&l| label_colour(l)).collect();
-    Image::from_vec(labels.width(), labels.height(), 3, data).expect("3 values per label") // invariant
+    Image::from_vec(labels.width(), labels.height(), 3, data).expect("3 values per label")
+    // invariant
 }
 
 /// Writes the colour-coded version of a label image as an RGB PNG.

@@ -68,7 +68,7 @@ fn write_header(w: &mut impl Write, vertices: usize, faces: Option<usize>) -> st
     if let Some(f) = faces {
         write!(w, "element face {f}\nproperty list uchar int vertex_indices\n")?;
     }
-    write!(w, "end_header\n")
+    writeln!(w, "end_header")
 }
 
 fn write_vertices(w: &mut impl Write, points: &LabelledPoints) -> std::io::Result<()> {

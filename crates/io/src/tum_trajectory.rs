@@ -34,7 +34,8 @@ fn parse_pose_line(line: &str) -> std::result::Result<StampedPose, String> {
     }
     let mut v = [0.0f64; 8];
     for (slot, field) in v.iter_mut().zip(&fields) {
-        *slot = field.parse::<f64>().ok().filter(|x| x.is_finite()).ok_or_else(|| format!("`{field}` is not a number"))?;
+        *slot =
+            field.parse::<f64>().ok().filter(|x| x.is_finite()).ok_or_else(|| format!("`{field}` is not a number"))?;
     }
     let q = Quaternion::new(v[7], v[4], v[5], v[6]);
     if q.norm() < 1e-9 {
@@ -48,7 +49,10 @@ fn parse_pose_line(line: &str) -> std::result::Result<StampedPose, String> {
 
 /// Writes poses in TUM format, atomically.
 pub fn write_tum_trajectory(path: &Path, poses: &[StampedPose]) -> Result<()> {
-    if let Some(p) = poses.iter().find(|p| !p.timestamp.is_finite() || !p.world_from_camera.translation.vector.iter().all(|v| v.is_finite())) {
+    if let Some(p) = poses
+        .iter()
+        .find(|p| !p.timestamp.is_finite() || !p.world_from_camera.translation.vector.iter().all(|v| v.is_finite()))
+    {
         return Err(Error::Invalid(format!("{}: pose at {} is not finite", path.display(), p.timestamp)));
     }
     write_atomic(path, |w| {

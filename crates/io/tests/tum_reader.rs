@@ -88,7 +88,11 @@ fn open_dataset_detects_tum_and_icl_layouts() {
     // Measured with Pillow + NumPy: median of valid RGBD/depth/00000.png = 1861 mm, valid fraction 0.869560546875.
     assert_eq!(frame.depth.median_raw(), Some(1861));
     let gt = frame.ground_truth.unwrap();
-    assert!((gt.translation.vector - nalgebra::Vector3::new(-0.31057997014702826, 0.5730122438481298, 2.1264800183565487)).norm() < 1e-12);
+    assert!(
+        (gt.translation.vector - nalgebra::Vector3::new(-0.31057997014702826, 0.5730122438481298, 2.1264800183565487))
+            .norm()
+            < 1e-12
+    );
     assert_eq!(d.ground_truth().unwrap().len(), 5);
 }
 
@@ -111,7 +115,7 @@ fn small_copy(n: usize) -> Option<tempfile::TempDir> {
 }
 
 fn open_err(dir: &Path) -> String {
-    let err = TumDataset::open(dir, &DatasetConfig::default()).err().expect("open must fail").to_string();
+    let err = TumDataset::open(dir, &DatasetConfig::default()).expect_err("open must fail").to_string();
     assert!(!err.contains('\n'), "error must be one line: {err}");
     err
 }

@@ -1,0 +1,5 @@
+//! One module per subcommand; each parses its arguments, calls the libraries and prints `key: value` lines.
+
+pub mod eval_seg;
+pub mod eval_traj;
+pub mod info;

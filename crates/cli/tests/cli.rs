@@ -1,0 +1,174 @@
+//! The `matfusion` binary end to end: output keys, values, and one-line errors with exit code 2.
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+
+use matfusion_core::Image;
+use matfusion_io::labels::write_label_png;
+
+fn matfusion(args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_matfusion")).args(args).output().unwrap()
+}
+
+fn shared(name: &str) -> Option<PathBuf> {
+    let dir = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../../shared/data").join(name);
+    if dir.exists() {
+        return Some(dir);
+    }
+    assert!(std::env::var("CI").map_or(true, |v| v != "true"), "{} missing under CI", dir.display());
+    None
+}
+
+/// The value printed for `key` as `key: value`.
+fn value<'a>(stdout: &'a str, key: &str) -> &'a str {
+    let prefix = format!("{key}: ");
+    stdout.lines().find_map(|l| l.strip_prefix(&prefix)).unwrap_or_else(|| panic!("no `{key}` in:\n{stdout}"))
+}
+
+fn assert_one_line_error(out: &Output, needle: &str) {
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(2), "stderr: {stderr}");
+    assert_eq!(stderr.trim().lines().count(), 1, "one line expected: {stderr}");
+    assert!(stderr.contains(needle), "`{needle}` not in: {stderr}");
+    assert!(out.stdout.is_empty(), "nothing may be printed on failure");
+}
+
+#[test]
+fn every_command_has_help() {
+    for command in ["info", "eval-traj", "eval-seg"] {
+        let out = matfusion(&[command, "--help"]);
+        assert!(out.status.success());
+        assert!(String::from_utf8_lossy(&out.stdout).contains("Usage: matfusion"));
+    }
+    let out = matfusion(&["no-such-command"]);
+    assert_eq!(out.status.code(), Some(2));
+}
+
+#[test]
+fn eval_traj_prints_evo_values() {
+    let Some(dir) = shared("evo_tum_trajectories") else { return };
+    let out = matfusion(&[
+        "eval-traj",
+        dir.join("fr2_desk_groundtruth.txt").to_str().unwrap(),
+        dir.join("fr2_desk_ORB.txt").to_str().unwrap(),
+        "--delta",
+        "1",
+    ]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    // evo 1.38.1 on the same files (see crates/eval/tests/evo_agreement.rs).
+    assert_eq!(value(&stdout, "ate_rmse_m"), "0.008146");
+    assert_eq!(value(&stdout, "rpe_trans_rmse_m"), "0.003598");
+    assert_eq!(value(&stdout, "rpe_rot_rmse_deg"), "0.286618");
+    assert_eq!(value(&stdout, "pairs"), "2225");
+}
+
+#[test]
+fn eval_traj_bad_input() {
+    let dir = tempfile::tempdir().unwrap();
+    let good = dir.path().join("good.txt");
+    std::fs::write(&good, "1 0 0 0 0 0 0 1\n2 1 0 0 0 0 0 1\n3 1 1 0 0 0 0 1\n4 0 1 1 0 0 0 1\n").unwrap();
+    let bad = dir.path().join("bad.txt");
+    std::fs::write(&bad, "# header\n1 0 0 0 0 0 0 1\n2 0 0 0 0 0 0\n").unwrap();
+    let out = matfusion(&["eval-traj", good.to_str().unwrap(), bad.to_str().unwrap()]);
+    assert_one_line_error(&out, "bad.txt:3");
+    let empty = dir.path().join("empty.txt");
+    std::fs::write(&empty, "# nothing\n").unwrap();
+    assert_one_line_error(&matfusion(&["eval-traj", good.to_str().unwrap(), empty.to_str().unwrap()]), "empty.txt");
+    let far = dir.path().join("far.txt");
+    std::fs::write(&far, "100 0 0 0 0 0 0 1\n").unwrap();
+    assert_one_line_error(&matfusion(&["eval-traj", good.to_str().unwrap(), far.to_str().unwrap()]), "associated");
+    let out = matfusion(&["eval-traj", good.to_str().unwrap(), good.to_str().unwrap()]);
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert_eq!(value(&stdout, "ate_rmse_m"), "0.000000");
+    assert_eq!(value(&stdout, "pairs"), "4");
+}
+
+fn labels(values: &[u8]) -> Image<u8> {
+    Image::from_vec(values.len() as u32, 1, 1, values.to_vec()).unwrap()
+}
+
+#[test]
+fn eval_seg_scores_and_confusion_png() {
+    let dir = tempfile::tempdir().unwrap();
+    let (pred, gt) = (dir.path().join("pred"), dir.path().join("gt"));
+    std::fs::create_dir_all(&pred).unwrap();
+    std::fs::create_dir_all(&gt).unwrap();
+    // Two images: 4 of 7 evaluated pixels right (the hand-worked example of the eval crate, split in two).
+    write_label_png(&gt.join("a.png"), &labels(&[0, 0, 0, 0])).unwrap();
+    write_label_png(&pred.join("a.png"), &labels(&[0, 0, 1, 255])).unwrap();
+    write_label_png(&gt.join("b.png"), &labels(&[1, 1, 2, 255])).unwrap();
+    write_label_png(&pred.join("b.png"), &labels(&[1, 1, 1, 0])).unwrap();
+    let confusion = dir.path().join("confusion.png");
+    let out = matfusion(&[
+        "eval-seg",
+        "--pred",
+        pred.to_str().unwrap(),
+        "--gt",
+        gt.to_str().unwrap(),
+        "--confusion",
+        confusion.to_str().unwrap(),
+    ]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert_eq!(value(&stdout, "pixel_acc"), format!("{:.6}", 4.0 / 7.0));
+    assert_eq!(value(&stdout, "mean_acc"), format!("{:.6}", 0.5));
+    assert_eq!(value(&stdout, "mean_iou"), format!("{:.6}", 1.0 / 3.0));
+    assert_eq!(value(&stdout, "fw_iou"), format!("{:.6}", 3.0 / 7.0));
+    assert_eq!(value(&stdout, "pixels"), "7");
+    let png = image::open(&confusion).unwrap();
+    assert_eq!(png.width(), 24 * 16);
+
+    // A missing prediction and a prediction of another size are one-line errors; no confusion PNG is written.
+    std::fs::remove_file(&confusion).unwrap();
+    write_label_png(&pred.join("b.png"), &labels(&[1, 1, 1])).unwrap();
+    let args = [
+        "eval-seg",
+        "--pred",
+        pred.to_str().unwrap(),
+        "--gt",
+        gt.to_str().unwrap(),
+        "--confusion",
+        confusion.to_str().unwrap(),
+    ];
+    assert_one_line_error(&matfusion(&args), "b.png");
+    assert!(!confusion.exists());
+    std::fs::remove_file(pred.join("b.png")).unwrap();
+    assert_one_line_error(&matfusion(&args), "no prediction");
+    // An RGB image is not a label image.
+    image::RgbImage::new(4, 1).save(pred.join("b.png")).unwrap();
+    assert_one_line_error(&matfusion(&args), "8-bit single-channel");
+}
+
+#[test]
+fn info_on_tum_and_icl() {
+    let Some(tum) = shared("tum_fr1_rpy_head") else { return };
+    let out = matfusion(&["info", tum.to_str().unwrap()]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert_eq!(value(&stdout, "frames"), "240");
+    assert_eq!(value(&stdout, "intrinsics"), "fx=517.3 fy=516.5 cx=318.6 cy=255.3");
+    assert_eq!(value(&stdout, "ground_truth"), "yes");
+    assert_eq!(value(&stdout, "frames_with_ground_truth"), "240");
+    let valid: f64 = value(&stdout, "depth_valid_fraction").parse().unwrap();
+    assert!((0.5..0.95).contains(&valid), "{valid}");
+    let duration: f64 = value(&stdout, "duration_s").parse().unwrap();
+    assert!((duration - 7.965).abs() < 0.01, "{duration}");
+
+    let Some(icl) = shared("icl_nuim_livingroom1_5frames") else { return };
+    let out = matfusion(&["info", icl.to_str().unwrap()]);
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert_eq!(value(&stdout, "frames"), "5");
+    assert_eq!(value(&stdout, "depth_scale"), "1000");
+}
+
+#[test]
+fn info_bad_input() {
+    assert_one_line_error(&matfusion(&["info", "/definitely/not/here"]), "/definitely/not/here");
+    let dir = tempfile::tempdir().unwrap();
+    let p: &Path = dir.path();
+    assert_one_line_error(&matfusion(&["info", p.to_str().unwrap()]), "not a dataset folder");
+    std::fs::write(p.join("rgb.txt"), "1.0 rgb/a.png\n").unwrap();
+    std::fs::write(p.join("depth.txt"), "# nothing but a comment\n").unwrap();
+    assert_one_line_error(&matfusion(&["info", p.to_str().unwrap()]), "depth.txt");
+}
