@@ -24,6 +24,8 @@ enum Command {
     EvalTraj(commands::eval_traj::Args),
     /// Segmentation scores of predicted label PNGs against ground-truth label PNGs matched by file name.
     EvalSeg(commands::eval_seg::Args),
+    /// Render a synthetic indoor sequence (TUM folder with material labels), or MINC-style training patches.
+    Synth(commands::synth::Args),
 }
 
 fn main() -> ExitCode {
@@ -43,6 +45,7 @@ fn main() -> ExitCode {
         Command::Info(args) => commands::info::run(&args),
         Command::EvalTraj(args) => commands::eval_traj::run(&args),
         Command::EvalSeg(args) => commands::eval_seg::run(&args),
+        Command::Synth(args) => commands::synth::run(&args),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

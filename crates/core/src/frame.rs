@@ -82,6 +82,8 @@ pub struct RgbdFrame {
     pub camera: PinholeCamera,
     /// Ground-truth `world_from_camera`, when the dataset has it for this time.
     pub ground_truth: Option<Pose>,
+    /// Ground-truth material label per pixel (MINC class index, 255 = unknown), when the dataset has it.
+    pub labels: Option<Image<u8>>,
 }
 
 impl RgbdFrame {
@@ -103,7 +105,7 @@ impl RgbdFrame {
                 sizes[0].0, sizes[0].1, sizes[1].0, sizes[1].1, sizes[2].0, sizes[2].1
             )));
         }
-        Ok(RgbdFrame { index, timestamp, colour, depth, camera, ground_truth: None })
+        Ok(RgbdFrame { index, timestamp, colour, depth, camera, ground_truth: None, labels: None })
     }
 
     /// The frame resampled to an ideal pinhole camera with the same intrinsics: colour bilinearly, depth by nearest

@@ -49,6 +49,10 @@ pub trait Dataset: Send {
     fn ground_truth(&self) -> Option<&Trajectory>;
     /// Counts of listed colour and depth images before association.
     fn listed_images(&self) -> (usize, usize);
+    /// Whether frames carry ground-truth material labels.
+    fn has_labels(&self) -> bool {
+        false
+    }
     /// The source images of pair `index` (colour, depth).
     fn image_paths(&self, index: usize) -> (PathBuf, PathBuf);
 }

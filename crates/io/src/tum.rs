@@ -59,6 +59,8 @@ pub struct TumDataset {
     depth_scale: f32,
     listed: (usize, usize),
     pairs: Vec<(ListEntry, ListEntry)>,
+    /// Label image of each pair, from `labels.txt` (matfusion synth and MINC-style datasets).
+    labels: Option<Vec<Option<ListEntry>>>,
     ground_truth: Option<Trajectory>,
     max_ground_truth_gap_s: f64,
 }
@@ -82,6 +84,26 @@ impl TumDataset {
             }
             pairs.push((rgb[i].clone(), depth[j].clone()));
         }
+        let labels_list = root.join("labels.txt");
+        let labels = if labels_list.exists() {
+            let entries = read_image_list(&labels_list)?;
+            let stamps: Vec<f64> = entries.iter().map(|e| e.timestamp).collect();
+            let pair_stamps: Vec<f64> = pairs.iter().map(|p: &(ListEntry, ListEntry)| p.0.timestamp).collect();
+            let mut per_pair = vec![None; pairs.len()];
+            for (i, j) in associate(&pair_stamps, &stamps, config.max_association_diff_s) {
+                if !root.join(&entries[j].file).is_file() {
+                    return Err(Error::parse(
+                        &labels_list,
+                        entries[j].line,
+                        format!("{} does not exist", entries[j].file.display()),
+                    ));
+                }
+                per_pair[i] = Some(entries[j].clone());
+            }
+            Some(per_pair)
+        } else {
+            None
+        };
         let gt_path = root.join("groundtruth.txt");
         let ground_truth = if gt_path.exists() { Some(read_tum_trajectory(&gt_path)?) } else { None };
         let (file, intrinsics_source) = find_intrinsics(root)?;
@@ -92,6 +114,7 @@ impl TumDataset {
             depth_scale: file.depth_scale.unwrap_or(TUM_DEPTH_SCALE),
             listed: (rgb.len(), depth.len()),
             pairs,
+            labels,
             ground_truth,
             max_ground_truth_gap_s: config.max_ground_truth_gap_s,
         })
@@ -133,7 +156,7 @@ impl Dataset for TumDataset {
             Error::Invalid(format!("{}: frame {index} out of range ({} frames)", self.root.display(), self.len()))
         })?;
         let gt = self.ground_truth.as_ref().and_then(|t| t.pose_at(rgb.timestamp, self.max_ground_truth_gap_s));
-        assemble_frame(
+        let mut frame = assemble_frame(
             index,
             rgb.timestamp,
             &self.root.join(&rgb.file),
@@ -141,7 +164,29 @@ impl Dataset for TumDataset {
             &self.camera,
             self.depth_scale,
             gt,
-        )
+        )?;
+        if let Some(entry) = self.labels.as_ref().and_then(|l| l[index].as_ref()) {
+            let path = self.root.join(&entry.file);
+            let labels = crate::labels::read_label_png(&path)?;
+            if (labels.width(), labels.height()) != (frame.colour.width(), frame.colour.height()) {
+                return Err(Error::format(
+                    &path,
+                    format!(
+                        "frame {index}: labels are {}x{} but the colour image is {}x{}",
+                        labels.width(),
+                        labels.height(),
+                        frame.colour.width(),
+                        frame.colour.height()
+                    ),
+                ));
+            }
+            frame.labels = Some(labels);
+        }
+        Ok(frame)
+    }
+
+    fn has_labels(&self) -> bool {
+        self.labels.is_some()
     }
 
     fn ground_truth(&self) -> Option<&Trajectory> {

@@ -3,6 +3,8 @@
 use std::path::PathBuf;
 
 use anyhow::Result;
+use matfusion_core::material::NUM_MATERIALS;
+use matfusion_core::Material;
 use matfusion_io::{open_dataset, DatasetConfig};
 
 /// Arguments of `info`.
@@ -23,6 +25,7 @@ pub fn run(args: &Args) -> Result<()> {
     let mut valid_sum = 0.0;
     let mut median_sum = 0.0;
     let mut medians = 0usize;
+    let mut classes = [0u64; NUM_MATERIALS + 1];
     for k in 0..samples {
         let index = if samples <= 1 { 0 } else { k * (n - 1) / (samples - 1) };
         let frame = dataset.frame(index)?;
@@ -30,6 +33,11 @@ pub fn run(args: &Args) -> Result<()> {
         if let Some(m) = frame.depth.median_raw() {
             median_sum += m as f64 / frame.depth.scale as f64;
             medians += 1;
+        }
+        if let Some(labels) = &frame.labels {
+            for &l in labels.data() {
+                classes[(l as usize).min(NUM_MATERIALS)] += 1;
+            }
         }
     }
     let (listed_colour, listed_depth) = dataset.listed_images();
@@ -59,6 +67,16 @@ pub fn run(args: &Args) -> Result<()> {
             println!("frames_with_ground_truth: {covered}");
         }
         None => println!("ground_truth: no"),
+    }
+    println!("labels: {}", if dataset.has_labels() { "yes" } else { "no" });
+    let labelled: u64 = classes.iter().sum();
+    if labelled > 0 {
+        // Class histogram over the sampled frames, fractions of labelled pixels.
+        println!("classes_present: {}", classes[..NUM_MATERIALS].iter().filter(|&&c| c > 0).count());
+        for (i, count) in classes.iter().enumerate() {
+            let name = Material::ALL.get(i).map_or("unknown", |m| m.minc_name());
+            println!("class_fraction_{name}: {:.5}", *count as f64 / labelled as f64);
+        }
     }
     Ok(())
 }

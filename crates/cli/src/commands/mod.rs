@@ -3,3 +3,4 @@
 pub mod eval_seg;
 pub mod eval_traj;
 pub mod info;
+pub mod synth;
