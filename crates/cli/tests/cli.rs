@@ -172,3 +172,77 @@ fn info_bad_input() {
     std::fs::write(p.join("depth.txt"), "# nothing but a comment\n").unwrap();
     assert_one_line_error(&matfusion(&["info", p.to_str().unwrap()]), "depth.txt");
 }
+
+#[test]
+fn synth_writes_a_dataset_that_info_reads() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("office");
+    let sheet = dir.path().join("sheet.png");
+    let args = [
+        "synth",
+        "--scene",
+        "office",
+        "--seed",
+        "3",
+        "--frames",
+        "4",
+        "--width",
+        "80",
+        "--height",
+        "60",
+        "--out",
+        out.to_str().unwrap(),
+        "--contact-sheet",
+        sheet.to_str().unwrap(),
+    ];
+    let result = matfusion(&args);
+    assert!(result.status.success(), "{}", String::from_utf8_lossy(&result.stderr));
+    let stdout = String::from_utf8_lossy(&result.stdout);
+    assert_eq!(value(&stdout, "frames"), "4");
+    assert!(value(&stdout, "render_fps").parse::<f64>().unwrap() > 0.0);
+    assert!(sheet.exists());
+    let info = matfusion(&["info", out.to_str().unwrap()]);
+    let info_out = String::from_utf8_lossy(&info.stdout);
+    assert_eq!(value(&info_out, "frames"), "4");
+    assert_eq!(value(&info_out, "labels"), "yes");
+    assert_eq!(value(&info_out, "frames_with_ground_truth"), "4");
+    assert!(value(&info_out, "intrinsics_source").ends_with("camera.toml"));
+    assert!(value(&info_out, "classes_present").parse::<usize>().unwrap() >= 3);
+    // The folder is not empty any more: a second run is refused with one line.
+    assert_one_line_error(&matfusion(&args), "not empty");
+    // Re-rendering from scene.toml gives the same frames.
+    let again = dir.path().join("again");
+    let result = matfusion(&[
+        "synth",
+        "--from-scene",
+        out.join("scene.toml").to_str().unwrap(),
+        "--out",
+        again.to_str().unwrap(),
+    ]);
+    assert!(result.status.success(), "{}", String::from_utf8_lossy(&result.stderr));
+    let first = std::fs::read_to_string(out.join("rgb.txt")).unwrap();
+    let name = first.lines().last().unwrap().split_whitespace().nth(1).unwrap();
+    assert_eq!(std::fs::read(out.join(name)).unwrap(), std::fs::read(again.join(name)).unwrap());
+}
+
+#[test]
+fn synth_bad_arguments() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("x");
+    assert_one_line_error(
+        &matfusion(&["synth", "--scene", "castle", "--out", out.to_str().unwrap()]),
+        "unknown scene `castle`",
+    );
+    assert_one_line_error(&matfusion(&["synth", "--path", "zigzag", "--out", out.to_str().unwrap()]), "unknown path");
+    assert_one_line_error(
+        &matfusion(&["synth", "--frames", "0", "--out", out.to_str().unwrap()]),
+        "invalid synth config",
+    );
+    let bad_scene = dir.path().join("scene.toml");
+    std::fs::write(&bad_scene, "[config]\nframes = \"many\"\n").unwrap();
+    assert_one_line_error(
+        &matfusion(&["synth", "--from-scene", bad_scene.to_str().unwrap(), "--out", out.to_str().unwrap()]),
+        "scene.toml",
+    );
+    assert!(!out.exists());
+}

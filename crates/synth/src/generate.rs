@@ -229,7 +229,7 @@ impl Piece {
             Piece::Poster => (0.6, 0.02),
             Piece::Bench => (1.5, 0.45),
             Piece::Drum => (0.65, 0.65),
-            Piece::Pipes => (2.0, 0.3),
+            Piece::Pipes => (2.0, 0.3), // the puddle in front extends 0.9 m into the room
             Piece::Crates => (1.2, 0.8),
             Piece::Sign => (0.5, 0.02),
             Piece::Bin => (0.4, 0.4),
@@ -472,7 +472,7 @@ fn person(b: &mut Builder, place: Place) {
     b.cuboid("torso", place, [0.0, 0.0, 1.12], [0.4, 0.24, 0.56], clothes);
     b.cylinder("neck", place, [0.0, 0.0, 1.4], 0.05, 0.08, Skin);
     b.sphere("head", place, [0.0, 0.02, 1.58], 0.11, Skin);
-    b.sphere("hair", place, [0.0, -0.03, 1.64], 0.105, Hair);
+    b.sphere("hair", place, [0.0, -0.04, 1.63], 0.12, Hair);
 }
 
 fn build_piece(b: &mut Builder, piece: Piece, place: Place, room_h: f64) {
@@ -606,6 +606,8 @@ fn build_piece(b: &mut Builder, piece: Piece, place: Place, room_h: f64) {
                 let m = b.pick(&[Metal, Metal, Painted]);
                 b.bar("pipe", place, [0.0, 0.0, z], r, w, m);
             }
+            // A leak: a puddle on the floor in front of the pipes.
+            b.cuboid("puddle", place, [0.2, 0.55, 0.003], [1.1, 0.7, 0.006], Water);
         }
         Piece::Crates => {
             b.cuboid("crate", place, [-0.3, 0.0, 0.3], [0.6, 0.6, 0.6], Wood);

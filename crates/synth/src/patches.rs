@@ -45,16 +45,25 @@ pub struct PatchSummary {
     pub frames: usize,
 }
 
-/// Renders frames of `sequence` until every class has its share of patches (or the sequence ends) and writes
-/// `out/images/<class>/<class>_NNNNNN.png`, `out/labels/{train1,validate1,test1}.txt` (85/5/10 split, MINC-2500's
-/// layout) and `out/frames/{rgb,labels}/NNNNNN.png`.
+/// Renders frames of the sequences in turn (frame 0 of each, then frame 1, …) until every class has its share of
+/// patches or the sequences end, and writes `out/images/<class>/<class>_NNNNNN.png`,
+/// `out/labels/{train1,validate1,test1}.txt` (85/5/10 split, MINC-2500's layout) and
+/// `out/frames/{rgb,labels}/S_NNNNNN.png` (sequence S). A patch is the largest of five nested squares around a
+/// random pixel that is pure enough, resampled to the full side (small objects such as fruit would never fill a
+/// full-size patch), as MINC's patches are resampled from photographs of varying scale.
 pub fn write_patches(
-    sequence: &Sequence,
+    sequences: &[Sequence],
     config: &PatchConfig,
     out: &Path,
     mut progress: impl FnMut(usize),
 ) -> Result<PatchSummary> {
-    let camera = sequence.camera();
+    let Some(first) = sequences.first() else {
+        return Err(Error::Invalid("no sequence to take patches from".into()));
+    };
+    let camera = *first.camera();
+    if sequences.iter().any(|s| *s.camera() != camera) {
+        return Err(Error::Invalid("all sequences must share one camera".into()));
+    }
     let side = (config.side_at_640 * camera.width / 640).max(8);
     if side >= camera.width || side >= camera.height {
         return Err(Error::Invalid(format!(
@@ -65,40 +74,58 @@ pub fn write_patches(
     let quota = config.patches.div_ceil(NUM_MATERIALS).max(1);
     let mut per_class = [0usize; NUM_MATERIALS];
     let mut written: Vec<String> = Vec::new();
-    let mut rng = Rng::derive(sequence.timestamp(0).to_bits(), 0x9A7C);
-    let frames_total = sequence.frames();
+    let mut rng = Rng::derive(sequences.len() as u64, 0x9A7C);
+    let frames_total = sequences.iter().map(Sequence::frames).max().unwrap_or(0);
     let mut frames = 0;
     for dir in ["frames/rgb", "frames/labels", "labels"] {
         std::fs::create_dir_all(out.join(dir)).map_err(|e| Error::io(out.join(dir), e))?;
     }
-    for index in 0..frames_total {
-        if written.len() >= config.patches {
-            break;
-        }
-        let frame = sequence.render(index);
-        frames += 1;
-        if index % config.full_frame_every.max(1) == 0 {
-            write_png_u8(&out.join(format!("frames/rgb/{index:06}.png")), &frame.colour)?;
-            write_label_png(&out.join(format!("frames/labels/{index:06}.png")), &frame.labels)?;
-        }
-        for _ in 0..config.candidates_per_frame {
+    'frames: for index in 0..frames_total {
+        for (s, sequence) in sequences.iter().enumerate().filter(|(_, q)| index < q.frames()) {
             if written.len() >= config.patches {
-                break;
+                break 'frames;
             }
-            let x0 = rng.below((camera.width - side) as usize) as u32;
-            let y0 = rng.below((camera.height - side) as usize) as u32;
-            let label = frame.labels.pixel(x0 + side / 2, y0 + side / 2)[0];
-            let Some(class) = Material::from_label(label) else { continue };
-            if per_class[class as usize] >= quota || purity(&frame.labels, x0, y0, side, label) < config.purity {
-                continue;
+            let frame = sequence.render(index);
+            frames += 1;
+            if index % config.full_frame_every.max(1) == 0 {
+                write_png_u8(&out.join(format!("frames/rgb/{s}_{index:06}.png")), &frame.colour)?;
+                write_label_png(&out.join(format!("frames/labels/{s}_{index:06}.png")), &frame.labels)?;
             }
-            per_class[class as usize] += 1;
-            let name = format!("images/{0}/{0}_{1:06}.png", class.minc_name(), per_class[class as usize]);
-            let path = out.join(&name);
-            std::fs::create_dir_all(path.parent().unwrap_or(out)).map_err(|e| Error::io(&path, e))?;
-            write_png_u8(&path, &crop(&frame.colour, x0, y0, side))?;
-            written.push(name);
-            progress(written.len());
+            // Candidate centres are drawn per class from that class's pixels, so rare classes (hair, water) get
+            // their share instead of the walls taking every random pick.
+            let mut pixels_of: Vec<Vec<(u32, u32)>> = vec![Vec::new(); NUM_MATERIALS];
+            for y in (side / 2..camera.height - side / 2).step_by(2) {
+                for x in (side / 2..camera.width - side / 2).step_by(2) {
+                    if let Some(class) = Material::from_label(frame.labels.pixel(x, y)[0]) {
+                        pixels_of[class as usize].push((x, y));
+                    }
+                }
+            }
+            let tries = config.candidates_per_frame / NUM_MATERIALS + 1;
+            for (class, pixels) in Material::ALL.into_iter().zip(&pixels_of).filter(|(_, p)| !p.is_empty()) {
+                let label = class.label();
+                for _ in 0..tries {
+                    if written.len() >= config.patches || per_class[class as usize] >= quota {
+                        break;
+                    }
+                    let (cx, cy) = pixels[rng.below(pixels.len())];
+                    let Some(crop_side) = [side, side * 2 / 3, side / 2, side / 3, side / 4]
+                        .into_iter()
+                        .filter(|&c| c >= 8)
+                        .find(|&c| purity(&frame.labels, cx - c / 2, cy - c / 2, c, label) >= config.purity)
+                    else {
+                        continue;
+                    };
+                    per_class[class as usize] += 1;
+                    let name = format!("images/{0}/{0}_{1:06}.png", class.minc_name(), per_class[class as usize]);
+                    let path = out.join(&name);
+                    std::fs::create_dir_all(path.parent().unwrap_or(out)).map_err(|e| Error::io(&path, e))?;
+                    let patch = crop_resized(&frame.colour, cx - crop_side / 2, cy - crop_side / 2, crop_side, side);
+                    write_png_u8(&path, &patch)?;
+                    written.push(name);
+                    progress(written.len());
+                }
+            }
         }
     }
     // MINC-2500 split files: one image path per line.
@@ -130,11 +157,22 @@ fn purity(labels: &Image<u8>, x0: u32, y0: u32, side: u32, label: u8) -> f64 {
     same as f64 / (side * side) as f64
 }
 
-fn crop(image: &Image<u8>, x0: u32, y0: u32, side: u32) -> Image<u8> {
+/// The `crop × crop` square at (`x0`, `y0`) resampled bilinearly to `side × side`.
+fn crop_resized(image: &Image<u8>, x0: u32, y0: u32, crop: u32, side: u32) -> Image<u8> {
     let mut out = Image::filled(side, side, 3, 0u8);
+    let scale = crop as f32 / side as f32;
     for y in 0..side {
         for x in 0..side {
-            out.pixel_mut(x, y).copy_from_slice(image.pixel(x0 + x, y0 + y));
+            let (sx, sy) = (((x as f32 + 0.5) * scale - 0.5).max(0.0), ((y as f32 + 0.5) * scale - 0.5).max(0.0));
+            let (ix, iy) = (sx.floor() as u32, sy.floor() as u32);
+            let (fx, fy) = (sx - ix as f32, sy - iy as f32);
+            let (ix1, iy1) = ((ix + 1).min(crop - 1), (iy + 1).min(crop - 1));
+            for c in 0..3 {
+                let at = |px: u32, py: u32| image.pixel(x0 + px, y0 + py)[c] as f32;
+                let top = at(ix, iy) * (1.0 - fx) + at(ix1, iy) * fx;
+                let bottom = at(ix, iy1) * (1.0 - fx) + at(ix1, iy1) * fx;
+                out.pixel_mut(x, y)[c] = (top * (1.0 - fy) + bottom * fy).round() as u8;
+            }
         }
     }
     out

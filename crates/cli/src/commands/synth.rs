@@ -52,7 +52,8 @@ pub struct Args {
     /// Re-render from a `scene.toml` written by an earlier run (other scene flags are ignored).
     #[arg(long)]
     from_scene: Option<PathBuf>,
-    /// Instead of a sequence, write N MINC-2500-style patches (folder per class) and full-frame label images.
+    /// Instead of a sequence, write N MINC-2500-style patches (folder per class) and full-frame label images, from
+    /// all five presets in turn (`--scene` is ignored; `--frames` frames of each).
     #[arg(long)]
     patches: Option<usize>,
     /// Also write a contact sheet PNG of a few frames with their label overlays.
@@ -104,14 +105,15 @@ fn progress_bar(total: usize, what: &str) -> ProgressBar {
 pub fn run(args: &Args) -> Result<()> {
     let config = config_from(args)?;
     let library = TextureLibrary::load(&TextureSearch::default());
-    let sequence = Sequence::new(&config, &library)?;
     let start = std::time::Instant::now();
     if let Some(n) = args.patches {
+        let sequences = Preset::ALL
+            .into_iter()
+            .map(|preset| Sequence::new(&SynthConfig { preset, ..config.clone() }, &library))
+            .collect::<matfusion_core::Result<Vec<_>>>()?;
         let bar = progress_bar(n, "patches");
-        let summary =
-            write_patches(&sequence, &PatchConfig { patches: n, ..PatchConfig::default() }, &args.out, |k| {
-                bar.set_position(k as u64)
-            })?;
+        let patch_config = PatchConfig { patches: n, ..PatchConfig::default() };
+        let summary = write_patches(&sequences, &patch_config, &args.out, |k| bar.set_position(k as u64))?;
         bar.finish_and_clear();
         println!("out: {}", args.out.display());
         println!("patches: {}", summary.patches);
@@ -121,6 +123,7 @@ pub fn run(args: &Args) -> Result<()> {
         }
         return Ok(());
     }
+    let sequence = Sequence::new(&config, &library)?;
     let bar = progress_bar(config.frames, "rendering");
     let histogram = write_tum_folder(&sequence, &args.out, |k| bar.set_position(k as u64))?;
     bar.finish_and_clear();
