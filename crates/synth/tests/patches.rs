@@ -44,6 +44,6 @@ fn patches_are_pure_balanced_and_listed_in_splits() {
     }
     let frames = std::fs::read_dir(dir.path().join("frames/labels")).unwrap().count();
     // Frames 0 and 10 of each sequence, unless the quotas filled up first.
-    assert!(frames >= 2 && frames <= 4, "{frames}");
+    assert!((2..=4).contains(&frames), "{frames}");
     assert!(write_patches(&[], &patch_config, dir.path(), |_| {}).is_err());
 }
