@@ -25,36 +25,70 @@ impl Default for DatasetConfig {
     }
 }
 
+/// What every opened dataset knows about itself.
+#[derive(Debug, Clone)]
+pub struct DatasetHeader {
+    /// The folder it was opened from.
+    pub root: PathBuf,
+    /// The camera of all frames (as stored, before undistortion).
+    pub camera: PinholeCamera,
+    /// Where the intrinsics came from.
+    pub intrinsics_source: IntrinsicsSource,
+    /// Raw depth units per metre.
+    pub depth_scale: f32,
+    /// The ground-truth trajectory, when the dataset has one.
+    pub ground_truth: Option<Trajectory>,
+}
+
+impl DatasetHeader {
+    /// The error for a frame index beyond `len`.
+    pub(crate) fn out_of_range(&self, index: usize, len: usize) -> Error {
+        Error::Invalid(format!("{}: frame {index} out of range ({len} frames)", self.root.display()))
+    }
+}
+
 /// An RGB-D sequence whose frames are read on demand (a sequence is never loaded whole into memory).
 pub trait Dataset: Send {
-    /// The folder it was opened from.
-    fn root(&self) -> &Path;
+    /// Root, camera, depth scale and ground truth.
+    fn header(&self) -> &DatasetHeader;
     /// Number of colour–depth pairs.
     fn len(&self) -> usize;
-    /// Whether there are no pairs.
-    fn is_empty(&self) -> bool {
-        self.len() == 0
-    }
-    /// The camera of all frames (as stored, before undistortion).
-    fn camera(&self) -> &PinholeCamera;
-    /// Where the intrinsics came from.
-    fn intrinsics_source(&self) -> &IntrinsicsSource;
-    /// Raw depth units per metre.
-    fn depth_scale(&self) -> f32;
     /// Timestamp of pair `index`, seconds.
     fn timestamp(&self, index: usize) -> f64;
     /// Reads pair `index`, with its ground-truth pose when there is one.
     fn frame(&self, index: usize) -> Result<RgbdFrame>;
-    /// The ground-truth trajectory, when the dataset has one.
-    fn ground_truth(&self) -> Option<&Trajectory>;
     /// Counts of listed colour and depth images before association.
     fn listed_images(&self) -> (usize, usize);
+    /// The source images of pair `index` (colour, depth).
+    fn image_paths(&self, index: usize) -> (PathBuf, PathBuf);
     /// Whether frames carry ground-truth material labels.
     fn has_labels(&self) -> bool {
         false
     }
-    /// The source images of pair `index` (colour, depth).
-    fn image_paths(&self, index: usize) -> (PathBuf, PathBuf);
+    /// Whether there are no pairs.
+    fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+    /// The folder it was opened from.
+    fn root(&self) -> &Path {
+        &self.header().root
+    }
+    /// The camera of all frames (as stored, before undistortion).
+    fn camera(&self) -> &PinholeCamera {
+        &self.header().camera
+    }
+    /// Where the intrinsics came from.
+    fn intrinsics_source(&self) -> &IntrinsicsSource {
+        &self.header().intrinsics_source
+    }
+    /// Raw depth units per metre.
+    fn depth_scale(&self) -> f32 {
+        self.header().depth_scale
+    }
+    /// The ground-truth trajectory, when the dataset has one.
+    fn ground_truth(&self) -> Option<&Trajectory> {
+        self.header().ground_truth.as_ref()
+    }
 }
 
 /// Iterates over all frames in order, reading each when asked for.

@@ -2,11 +2,11 @@
 
 use std::path::{Path, PathBuf};
 
-use matfusion_core::{Error, PinholeCamera, Pose, Result, RgbdFrame, StampedPose, Trajectory};
+use matfusion_core::{Error, Pose, Result, RgbdFrame, StampedPose, Trajectory};
 use nalgebra::{Matrix3, Matrix4, Rotation3, Translation3, UnitQuaternion};
 
-use crate::camera_file::{find_intrinsics, IntrinsicsSource};
-use crate::dataset::{assemble_frame, Dataset, DatasetConfig};
+use crate::camera_file::find_intrinsics;
+use crate::dataset::{assemble_frame, Dataset, DatasetConfig, DatasetHeader};
 
 /// ICL-NUIM and Redwood store depth in millimetres.
 pub const ICL_DEPTH_SCALE: f32 = 1000.0;
@@ -73,12 +73,8 @@ fn pose_from_matrix(m: &Matrix4<f64>) -> std::result::Result<Pose, String> {
 /// An ICL-NUIM/Redwood folder, opened.
 #[derive(Debug, Clone)]
 pub struct IclDataset {
-    root: PathBuf,
-    camera: PinholeCamera,
-    intrinsics_source: IntrinsicsSource,
-    depth_scale: f32,
+    header: DatasetHeader,
     pairs: Vec<(PathBuf, PathBuf)>,
-    ground_truth: Option<Trajectory>,
 }
 
 impl IclDataset {
@@ -111,12 +107,14 @@ impl IclDataset {
         };
         let (file, intrinsics_source) = find_intrinsics(root)?;
         Ok(IclDataset {
-            root: root.to_path_buf(),
-            camera: file.camera,
-            intrinsics_source,
-            depth_scale: file.depth_scale.unwrap_or(ICL_DEPTH_SCALE),
+            header: DatasetHeader {
+                root: root.to_path_buf(),
+                camera: file.camera,
+                intrinsics_source,
+                depth_scale: file.depth_scale.unwrap_or(ICL_DEPTH_SCALE),
+                ground_truth,
+            },
             pairs,
-            ground_truth,
         })
     }
 }
@@ -169,24 +167,12 @@ fn pair_by_stem(root: &Path) -> Result<Vec<(PathBuf, PathBuf)>> {
 }
 
 impl Dataset for IclDataset {
-    fn root(&self) -> &Path {
-        &self.root
+    fn header(&self) -> &DatasetHeader {
+        &self.header
     }
 
     fn len(&self) -> usize {
         self.pairs.len()
-    }
-
-    fn camera(&self) -> &PinholeCamera {
-        &self.camera
-    }
-
-    fn intrinsics_source(&self) -> &IntrinsicsSource {
-        &self.intrinsics_source
-    }
-
-    fn depth_scale(&self) -> f32 {
-        self.depth_scale
     }
 
     fn timestamp(&self, index: usize) -> f64 {
@@ -194,17 +180,14 @@ impl Dataset for IclDataset {
     }
 
     fn frame(&self, index: usize) -> Result<RgbdFrame> {
-        let (colour, depth) = self.pairs.get(index).ok_or_else(|| {
-            Error::Invalid(format!("{}: frame {index} out of range ({} frames)", self.root.display(), self.len()))
-        })?;
+        let (colour, depth) = self.pairs.get(index).ok_or_else(|| self.header.out_of_range(index, self.len()))?;
         let t = self.timestamp(index);
-        let gt =
-            self.ground_truth.as_ref().and_then(|g| g.nearest_index(t, 1e-6).map(|i| g.poses()[i].world_from_camera));
-        assemble_frame(index, t, colour, depth, &self.camera, self.depth_scale, gt)
-    }
-
-    fn ground_truth(&self) -> Option<&Trajectory> {
-        self.ground_truth.as_ref()
+        let gt = self
+            .header
+            .ground_truth
+            .as_ref()
+            .and_then(|g| g.nearest_index(t, 1e-6).map(|i| g.poses()[i].world_from_camera));
+        assemble_frame(index, t, colour, depth, &self.header.camera, self.header.depth_scale, gt)
     }
 
     fn listed_images(&self) -> (usize, usize) {

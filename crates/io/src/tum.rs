@@ -2,11 +2,11 @@
 
 use std::path::{Path, PathBuf};
 
-use matfusion_core::{Error, PinholeCamera, Result, RgbdFrame, Trajectory};
+use matfusion_core::{Error, Result, RgbdFrame};
 
 use crate::associate::associate;
-use crate::camera_file::{find_intrinsics, IntrinsicsSource};
-use crate::dataset::{assemble_frame, Dataset, DatasetConfig};
+use crate::camera_file::find_intrinsics;
+use crate::dataset::{assemble_frame, Dataset, DatasetConfig, DatasetHeader};
 use crate::read_tum_trajectory;
 
 /// TUM stores depth in units of 1/5000 m.
@@ -53,15 +53,11 @@ pub fn read_image_list(path: &Path) -> Result<Vec<ListEntry>> {
 /// A TUM RGB-D folder, opened: lists parsed and associated, files checked to exist, intrinsics resolved.
 #[derive(Debug, Clone)]
 pub struct TumDataset {
-    root: PathBuf,
-    camera: PinholeCamera,
-    intrinsics_source: IntrinsicsSource,
-    depth_scale: f32,
+    header: DatasetHeader,
     listed: (usize, usize),
     pairs: Vec<(ListEntry, ListEntry)>,
     /// Label image of each pair, from `labels.txt` (matfusion synth and MINC-style datasets).
     labels: Option<Vec<Option<ListEntry>>>,
-    ground_truth: Option<Trajectory>,
     max_ground_truth_gap_s: f64,
 }
 
@@ -108,14 +104,16 @@ impl TumDataset {
         let ground_truth = if gt_path.exists() { Some(read_tum_trajectory(&gt_path)?) } else { None };
         let (file, intrinsics_source) = find_intrinsics(root)?;
         Ok(TumDataset {
-            root: root.to_path_buf(),
-            camera: file.camera,
-            intrinsics_source,
-            depth_scale: file.depth_scale.unwrap_or(TUM_DEPTH_SCALE),
+            header: DatasetHeader {
+                root: root.to_path_buf(),
+                camera: file.camera,
+                intrinsics_source,
+                depth_scale: file.depth_scale.unwrap_or(TUM_DEPTH_SCALE),
+                ground_truth,
+            },
             listed: (rgb.len(), depth.len()),
             pairs,
             labels,
-            ground_truth,
             max_ground_truth_gap_s: config.max_ground_truth_gap_s,
         })
     }
@@ -127,24 +125,12 @@ impl TumDataset {
 }
 
 impl Dataset for TumDataset {
-    fn root(&self) -> &Path {
-        &self.root
+    fn header(&self) -> &DatasetHeader {
+        &self.header
     }
 
     fn len(&self) -> usize {
         self.pairs.len()
-    }
-
-    fn camera(&self) -> &PinholeCamera {
-        &self.camera
-    }
-
-    fn intrinsics_source(&self) -> &IntrinsicsSource {
-        &self.intrinsics_source
-    }
-
-    fn depth_scale(&self) -> f32 {
-        self.depth_scale
     }
 
     fn timestamp(&self, index: usize) -> f64 {
@@ -152,21 +138,19 @@ impl Dataset for TumDataset {
     }
 
     fn frame(&self, index: usize) -> Result<RgbdFrame> {
-        let (rgb, depth) = self.pairs.get(index).ok_or_else(|| {
-            Error::Invalid(format!("{}: frame {index} out of range ({} frames)", self.root.display(), self.len()))
-        })?;
-        let gt = self.ground_truth.as_ref().and_then(|t| t.pose_at(rgb.timestamp, self.max_ground_truth_gap_s));
+        let (rgb, depth) = self.pairs.get(index).ok_or_else(|| self.header.out_of_range(index, self.len()))?;
+        let gt = self.header.ground_truth.as_ref().and_then(|t| t.pose_at(rgb.timestamp, self.max_ground_truth_gap_s));
         let mut frame = assemble_frame(
             index,
             rgb.timestamp,
-            &self.root.join(&rgb.file),
-            &self.root.join(&depth.file),
-            &self.camera,
-            self.depth_scale,
+            &self.header.root.join(&rgb.file),
+            &self.header.root.join(&depth.file),
+            &self.header.camera,
+            self.header.depth_scale,
             gt,
         )?;
         if let Some(entry) = self.labels.as_ref().and_then(|l| l[index].as_ref()) {
-            let path = self.root.join(&entry.file);
+            let path = self.header.root.join(&entry.file);
             let labels = crate::labels::read_label_png(&path)?;
             if (labels.width(), labels.height()) != (frame.colour.width(), frame.colour.height()) {
                 return Err(Error::format(
@@ -189,16 +173,12 @@ impl Dataset for TumDataset {
         self.labels.is_some()
     }
 
-    fn ground_truth(&self) -> Option<&Trajectory> {
-        self.ground_truth.as_ref()
-    }
-
     fn listed_images(&self) -> (usize, usize) {
         self.listed
     }
 
     fn image_paths(&self, index: usize) -> (PathBuf, PathBuf) {
         let (rgb, depth) = &self.pairs[index];
-        (self.root.join(&rgb.file), self.root.join(&depth.file))
+        (self.header.root.join(&rgb.file), self.header.root.join(&depth.file))
     }
 }

@@ -61,6 +61,21 @@ pub struct Surface {
     pub finish: Finish,
 }
 
+impl Surface {
+    /// The material's first texture, unjittered, with its typical finish.
+    pub fn plain(material: Material) -> Surface {
+        Surface {
+            material,
+            texture: 0,
+            uv_scale: 1.0,
+            uv_rotation: 0.0,
+            uv_offset: [0.0; 2],
+            gain: [1.0; 3],
+            finish: Finish::typical(material),
+        }
+    }
+}
+
 /// A primitive in its own frame: boxes and spheres centred on the origin, cylinders along z centred on the origin.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub enum Shape {
@@ -540,18 +555,6 @@ mod tests {
     use super::*;
     use nalgebra::{Translation3, UnitQuaternion};
 
-    fn surface(material: Material) -> Surface {
-        Surface {
-            material,
-            texture: 0,
-            uv_scale: 1.0,
-            uv_rotation: 0.0,
-            uv_offset: [0.0; 2],
-            gain: [1.0; 3],
-            finish: Finish::Matte,
-        }
-    }
-
     fn object(shape: Shape, at: [f64; 3], yaw: f64, inward: bool) -> Object {
         Object {
             name: "test".into(),
@@ -560,7 +563,7 @@ mod tests {
                 Translation3::new(at[0], at[1], at[2]),
                 UnitQuaternion::from_euler_angles(0.0, 0.0, yaw),
             ),
-            surfaces: vec![surface(Material::Wood)],
+            surfaces: vec![Surface::plain(Material::Wood)],
             inward,
         }
     }

@@ -6,31 +6,19 @@ use matfusion_core::{Material, PinholeCamera, UNKNOWN_LABEL};
 use matfusion_io::{Dataset, DatasetConfig, TumDataset};
 use matfusion_synth::path::look;
 use matfusion_synth::render::sensor_depth;
-use matfusion_synth::scene::{Finish, Object, Scene, Shape, Surface};
+use matfusion_synth::scene::{Object, Scene, Shape, Surface};
 use matfusion_synth::sequence::{count_classes, write_tum_folder};
 use matfusion_synth::{
     generate, DepthNoiseConfig, Preset, Renderer, Sequence, SynthConfig, TextureLibrary, TextureSearch,
 };
 use nalgebra::{Isometry3, Point3, Vector3};
 
-fn surface(material: Material) -> Surface {
-    Surface {
-        material,
-        texture: 0,
-        uv_scale: 1.0,
-        uv_rotation: 0.0,
-        uv_offset: [0.0; 2],
-        gain: [1.0; 3],
-        finish: Finish::typical(material),
-    }
-}
-
 fn object(name: &str, shape: Shape, at: [f64; 3], material: Material, inward: bool) -> Object {
     Object {
         name: name.into(),
         shape,
         world_from_object: Isometry3::translation(at[0], at[1], at[2]),
-        surfaces: vec![surface(material)],
+        surfaces: vec![Surface::plain(material)],
         inward,
     }
 }
@@ -244,4 +232,19 @@ fn every_class_appears_in_a_300_frame_render_of_all_presets() {
     for (class, count) in Material::ALL.iter().zip(histogram) {
         assert!(count > 0, "{class} never seen");
     }
+}
+
+#[test]
+fn motion_blur_changes_colour_only() {
+    let library = TextureLibrary::load(&TextureSearch::none());
+    let mut config =
+        SynthConfig { preset: Preset::Office, seed: 2, frames: 3, width: 96, height: 72, ..SynthConfig::default() };
+    config.path.rotation_dps = 90.0;
+    let sharp = Sequence::new(&config, &library).unwrap().render(1);
+    config.motion_blur = true;
+    let blurred = Sequence::new(&config, &library).unwrap().render(1);
+    assert_eq!(sharp.labels, blurred.labels);
+    assert_eq!(sharp.depth, blurred.depth);
+    let changed = sharp.colour.data().iter().zip(blurred.colour.data()).filter(|(a, b)| a != b).count();
+    assert!(changed > sharp.colour.data().len() / 20, "blur changed only {changed} values");
 }
