@@ -24,6 +24,8 @@ enum Command {
     EvalTraj(commands::eval_traj::Args),
     /// Segmentation scores of predicted label PNGs against ground-truth label PNGs matched by file name.
     EvalSeg(commands::eval_seg::Args),
+    /// Dense-CRF mean-field inference on one image (pydensecrf conventions: unary (L, H, W) = −log p, labels (H, W)).
+    Crf(commands::crf::Args),
     /// Render a synthetic indoor sequence (TUM folder with material labels), or MINC-style training patches.
     Synth(commands::synth::Args),
 }
@@ -46,6 +48,7 @@ fn main() -> ExitCode {
         Command::EvalTraj(args) => commands::eval_traj::run(&args),
         Command::EvalSeg(args) => commands::eval_seg::run(&args),
         Command::Synth(args) => commands::synth::run(&args),
+        Command::Crf(args) => commands::crf::run(&args),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

@@ -246,3 +246,71 @@ fn synth_bad_arguments() {
     );
     assert!(!out.exists());
 }
+
+fn write_f32_npy(path: &Path, shape: Vec<usize>, values: Vec<f32>) {
+    use matfusion_io::npy::{write_npy, NpyArray, NpyData};
+    write_npy(path, &NpyArray { shape, data: NpyData::F32(values) }).unwrap();
+}
+
+#[test]
+fn crf_smooths_noisy_unaries_and_refuses_bad_input() {
+    use matfusion_io::npy::read_npy;
+    let dir = tempfile::tempdir().unwrap();
+    let (w, h) = (40usize, 30usize);
+    // Two colour halves; unaries slightly favour the right label, with every fifth pixel wrong.
+    let mut rgb = image::RgbImage::new(w as u32, h as u32);
+    let mut unary = vec![0f32; 2 * w * h];
+    for y in 0..h {
+        for x in 0..w {
+            let right = x >= w / 2;
+            rgb.put_pixel(x as u32, y as u32, image::Rgb(if right { [30, 40, 220] } else { [220, 40, 30] }));
+            let i = y * w + x;
+            let wrong = (x * 7 + y * 3) % 5 == 0;
+            let label = right ^ wrong;
+            unary[i] = if label { 0.9 } else { 0.5 };
+            unary[w * h + i] = if label { 0.5 } else { 0.9 };
+        }
+    }
+    let image_path = dir.path().join("rgb.png");
+    rgb.save(&image_path).unwrap();
+    let unary_path = dir.path().join("u.npy");
+    write_f32_npy(&unary_path, vec![2, h, w], unary.clone());
+    let (out, q) = (dir.path().join("labels.npy"), dir.path().join("q.npy"));
+    let args = |u: &Path| {
+        vec![
+            "crf".to_string(),
+            "--image".into(),
+            image_path.display().to_string(),
+            "--unary".into(),
+            u.display().to_string(),
+            "--out".into(),
+            out.display().to_string(),
+            "--q".into(),
+            q.display().to_string(),
+        ]
+    };
+    let run = |a: Vec<String>| Command::new(env!("CARGO_BIN_EXE_matfusion")).args(a).output().unwrap();
+    let result = run(args(&unary_path));
+    assert!(result.status.success(), "{}", String::from_utf8_lossy(&result.stderr));
+    assert_eq!(value(&String::from_utf8_lossy(&result.stdout), "labels"), "2");
+    let labels = read_npy(&out).unwrap();
+    assert_eq!(labels.shape, vec![h, w]);
+    let labels = labels.to_i64().unwrap();
+    let correct = (0..w * h).filter(|&i| labels[i] == ((i % w) >= w / 2) as i64).count();
+    assert_eq!(correct, w * h, "the CRF must remove every wrong unary");
+    assert_eq!(read_npy(&q).unwrap().shape, vec![2, h, w]);
+
+    std::fs::remove_file(&out).unwrap();
+    let wrong_shape = dir.path().join("wrong.npy");
+    write_f32_npy(&wrong_shape, vec![2, h, w - 1], vec![0.5; 2 * h * (w - 1)]);
+    assert_one_line_error(&run(args(&wrong_shape)), "wrong.npy");
+    let mut with_nan = unary.clone();
+    with_nan[5] = f32::NAN;
+    let nan_path = dir.path().join("nan.npy");
+    write_f32_npy(&nan_path, vec![2, h, w], with_nan);
+    assert_one_line_error(&run(args(&nan_path)), "not finite");
+    let zero = dir.path().join("zero.npy");
+    write_f32_npy(&zero, vec![0, h, w], vec![]);
+    assert_one_line_error(&run(args(&zero)), "zero labels");
+    assert!(!out.exists(), "no output on failure");
+}

@@ -12,6 +12,7 @@ pub mod dataset;
 pub mod icl;
 pub mod images;
 pub mod labels;
+pub mod npy;
 pub mod ply;
 pub mod tum;
 pub mod tum_trajectory;

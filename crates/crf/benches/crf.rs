@@ -1,0 +1,145 @@
+//! Dense-CRF speed, side by side with pydensecrf (Krähenbühl's code) in the same run when the bench venv exists.
+//! Run: `cargo bench -p matfusion-crf --bench crf` (prints `key: value` lines). `CRF_BENCH_SIZES=640x480,224x224`
+//! picks sizes; `CRF_BENCH_PEER=0` skips pydensecrf.
+
+use std::path::PathBuf;
+use std::process::Command;
+use std::time::Instant;
+
+use matfusion_crf::kernel::{bilateral_features, position_features};
+use matfusion_crf::{infer, DenseCrfConfig, DepthPositions, Kernel, Normalization};
+
+fn noise(seed: u64, n: usize) -> Vec<f32> {
+    let mut s = seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1;
+    (0..n)
+        .map(|_| {
+            s ^= s << 13;
+            s ^= s >> 7;
+            s ^= s << 17;
+            (s >> 40) as f32 / (1u64 << 24) as f32
+        })
+        .collect()
+}
+
+/// A real TUM frame resized by nearest neighbour to `w × h`, as RGB bytes.
+fn image(w: usize, h: usize) -> Vec<u8> {
+    let path = PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+        .join("../../../shared/data/tum_fr1_rpy_head/rgb/1305031237.493702.png");
+    let img = match image_rgb(&path) {
+        Some(i) => i,
+        None => return noise(1, w * h * 3).iter().map(|v| (v * 255.0) as u8).collect(),
+    };
+    let (iw, ih, data) = img;
+    let mut out = Vec::with_capacity(w * h * 3);
+    for y in 0..h {
+        for x in 0..w {
+            let (sx, sy) = (x * iw / w, y * ih / h);
+            out.extend_from_slice(&data[(sy * iw + sx) * 3..(sy * iw + sx) * 3 + 3]);
+        }
+    }
+    out
+}
+
+fn image_rgb(path: &std::path::Path) -> Option<(usize, usize, Vec<u8>)> {
+    let bytes = std::fs::read(path).ok()?;
+    let decoded = png_decode(&bytes)?;
+    Some(decoded)
+}
+
+fn png_decode(bytes: &[u8]) -> Option<(usize, usize, Vec<u8>)> {
+    let img = image::load_from_memory(bytes).ok()?.into_rgb8();
+    let (w, h) = img.dimensions();
+    Some((w as usize, h as usize, img.into_raw()))
+}
+
+fn median_ms(mut f: impl FnMut(), repeats: usize) -> f64 {
+    let mut times: Vec<f64> = (0..repeats)
+        .map(|_| {
+            let t = Instant::now();
+            f();
+            t.elapsed().as_secs_f64() * 1000.0
+        })
+        .collect();
+    times.sort_by(f64::total_cmp);
+    times[times.len() / 2]
+}
+
+/// pydensecrf's figures for the same size, from `../shared/bench/densecrf_bench.py`.
+fn peer(w: usize, h: usize) -> Option<(f64, f64, f64)> {
+    if std::env::var("CRF_BENCH_PEER").is_ok_and(|v| v == "0") {
+        return None;
+    }
+    let venv = std::env::var("BENCH_VENV")
+        .map(PathBuf::from)
+        .unwrap_or_else(|_| PathBuf::from(std::env::var("HOME").unwrap_or_default()).join(".cache/matfusion-bench"));
+    let script = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../../shared/bench/densecrf_bench.py");
+    let dir = tempfile::tempdir().ok()?;
+    let out = Command::new(venv.join("venv/bin/python"))
+        .arg(script)
+        .args(["--width", &w.to_string(), "--height", &h.to_string(), "--iters", "5", "10", "--no-save-q", "--out-dir"])
+        .arg(dir.path())
+        .output()
+        .ok()?;
+    let text = String::from_utf8_lossy(&out.stdout);
+    let get = |k: &str| {
+        text.lines().find_map(|l| l.strip_prefix(&format!("{k}: "))).and_then(|v| v.trim().parse::<f64>().ok())
+    };
+    Some((get("setup_ms_median")?, get("inference_ms_it5_median")?, get("inference_ms_it10_median")?))
+}
+
+fn main() {
+    let sizes = std::env::var("CRF_BENCH_SIZES").unwrap_or_else(|_| "640x480,500x500,320x240,224x224".into());
+    let threads = rayon::current_num_threads();
+    println!("threads: {threads}");
+    let labels = 23;
+    for size in sizes.split(',') {
+        let Some((w, h)) =
+            size.split_once('x').and_then(|(a, b)| Some((a.parse::<usize>().ok()?, b.parse::<usize>().ok()?)))
+        else {
+            continue;
+        };
+        let n = w * h;
+        let rgb = image(w, h);
+        let unary: Vec<f32> = noise(2, n * labels).iter().map(|v| -(0.05 + v).ln()).collect();
+        let config = DenseCrfConfig::default();
+        let tag = format!("{w}x{h}");
+        let reps = if n > 200_000 { 3 } else { 5 };
+        let setup = median_ms(|| drop(config.build(&rgb, w, h, labels, None).unwrap()), reps);
+        let crf = config.build(&rgb, w, h, labels, None).unwrap();
+        let it5 = median_ms(|| drop(infer(&crf, &unary, 5).unwrap()), reps);
+        let it10 = median_ms(|| drop(infer(&crf, &unary, 10).unwrap()), reps);
+        println!("{tag}_setup_ms: {setup:.1}");
+        println!("{tag}_it5_ms: {it5:.1}");
+        println!("{tag}_it10_ms: {it10:.1}");
+        println!("{tag}_total_it5_ms: {:.1}", setup + it5);
+        // Components.
+        let features = bilateral_features(&rgb, w, h, 80.0, 13.0);
+        let bilateral = Kernel::new(&features, 5, Normalization::Symmetric, false).unwrap();
+        let gauss = Kernel::new(&position_features(w, h, 3.0), 2, Normalization::Symmetric, false).unwrap();
+        let q: Vec<f32> = noise(3, n * labels);
+        println!("{tag}_bilateral_lattice_points: {}", bilateral.lattice().lattice_points());
+        println!("{tag}_gauss_lattice_points: {}", gauss.lattice().lattice_points());
+        println!("{tag}_bilateral_filter_ms: {:.1}", median_ms(|| drop(bilateral.apply(&q, labels, false)), reps));
+        println!("{tag}_gauss_filter_ms: {:.1}", median_ms(|| drop(gauss.apply(&q, labels, false)), reps));
+        // Depth-aware (6-D appearance, 3-D smoothness) on a synthetic slanted plane.
+        let depth = DepthPositions {
+            depth_m: (0..n).map(|i| 1.0 + 2.0 * (i % w) as f32 / w as f32).collect(),
+            fx: 517.3 * w as f32 / 640.0,
+            fy: 516.5 * h as f32 / 480.0,
+            cx: w as f32 / 2.0,
+            cy: h as f32 / 2.0,
+        };
+        let depth_setup = median_ms(|| drop(config.build(&rgb, w, h, labels, Some(&depth)).unwrap()), reps);
+        let depth_crf = config.build(&rgb, w, h, labels, Some(&depth)).unwrap();
+        let depth_it5 = median_ms(|| drop(infer(&depth_crf, &unary, 5).unwrap()), reps);
+        println!("{tag}_depth_aware_setup_ms: {depth_setup:.1}");
+        println!("{tag}_depth_aware_it5_ms: {depth_it5:.1}");
+        if let Some((p_setup, p5, p10)) = peer(w, h) {
+            println!("{tag}_pydensecrf_setup_ms: {p_setup:.1}");
+            println!("{tag}_pydensecrf_it5_ms: {p5:.1}");
+            println!("{tag}_pydensecrf_it10_ms: {p10:.1}");
+            println!("{tag}_speedup_total_it5: {:.2}", (p_setup + p5) / (setup + it5));
+            println!("{tag}_speedup_total_it10: {:.2}", (p_setup + p10) / (setup + it10));
+        }
+    }
+}

@@ -1,0 +1,194 @@
+//! Pairwise kernels of a dense CRF: a lattice with a normalisation, and the feature spaces of the seed's eq. 3.
+
+use serde::{Deserialize, Serialize};
+
+use crate::lattice::{Lattice, Scaling};
+use crate::real::Real;
+use crate::CrfError;
+
+/// How a kernel's filter output is normalised.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "kebab-case")]
+pub enum Normalization {
+    /// `n ⊙ K(n ⊙ Q)` with `n = (K 1)^(-1/2)`: Krähenbühl's `NORMALIZE_SYMMETRIC`, pydensecrf's default.
+    #[default]
+    Symmetric,
+    /// `K(Q) / K(1)`: divide by the filtered ones, as CRF-RNN does.
+    DivideByOnes,
+    /// The raw filter.
+    None,
+}
+
+/// A Gaussian kernel over per-pixel features, ready to pass messages.
+#[derive(Debug, Clone)]
+pub struct Kernel {
+    lattice: Lattice,
+    normalization: Normalization,
+    exclude_self: bool,
+    /// Per-pixel normaliser (see [`Normalization`]).
+    norm: Vec<f32>,
+    /// The filter's weight of each pixel on itself (empty unless `exclude_self`).
+    self_weight: Vec<f32>,
+}
+
+impl Kernel {
+    /// A kernel over `features` (n × `dim`, in units of the kernel's standard deviations). With `exclude_self` a
+    /// pixel sends no message to itself (the seed's Algorithm 1 sums over j ≠ i): the lattice's own weight of each
+    /// pixel on itself ([`Lattice::self_weights`], the filter's diagonal) is taken out, `K' = K − diag(K_ii)`, before
+    /// normalising. (The exact Gaussian's self weight is 1, but the lattice's gain is not — about 0.87 for d = 2
+    /// and 0.54 for d = 5 — so subtracting 1 would remove too much or too little.)
+    pub fn new(
+        features: &[f32],
+        dim: usize,
+        normalization: Normalization,
+        exclude_self: bool,
+    ) -> Result<Self, CrfError> {
+        let lattice = Lattice::new(features, dim)?;
+        let n = lattice.len();
+        let mut ones = lattice.filter(&vec![1.0f32; n], 1, false);
+        let self_weight = if exclude_self { lattice.self_weights() } else { Vec::new() };
+        for (v, w) in ones.iter_mut().zip(&self_weight) {
+            *v -= w;
+        }
+        let norm = match normalization {
+            Normalization::Symmetric => ones.iter().map(|&v| 1.0 / (v.max(0.0) + 1e-20).sqrt()).collect(),
+            Normalization::DivideByOnes => ones.iter().map(|&v| 1.0 / (v.max(0.0) + 1e-20)).collect(),
+            Normalization::None => vec![1.0; n],
+        };
+        Ok(Kernel { lattice, normalization, exclude_self, norm, self_weight })
+    }
+
+    /// Number of pixels.
+    pub fn len(&self) -> usize {
+        self.lattice.len()
+    }
+
+    /// Whether there are no pixels.
+    pub fn is_empty(&self) -> bool {
+        self.lattice.is_empty()
+    }
+
+    /// The underlying lattice.
+    pub fn lattice(&self) -> &Lattice {
+        &self.lattice
+    }
+
+    /// Messages `K̃ Q` for `q` (n × `channels`, interleaved); `transpose` applies `K̃ᵀ` (for the backward pass).
+    pub fn apply<T: Real>(&self, q: &[T], channels: usize, transpose: bool) -> Vec<T> {
+        let mut out = vec![T::ZERO; q.len()];
+        self.apply_into(q, channels, transpose, &mut out, &mut KernelWorkspace::default());
+        out
+    }
+
+    /// [`Kernel::apply`] into `out`, reusing `workspace`.
+    pub fn apply_into<T: Real>(
+        &self,
+        q: &[T],
+        channels: usize,
+        transpose: bool,
+        out: &mut [T],
+        workspace: &mut KernelWorkspace<T>,
+    ) {
+        let scaled_in = match self.normalization {
+            Normalization::Symmetric => true,
+            Normalization::DivideByOnes => transpose,
+            Normalization::None => false,
+        };
+        let scaled_out = match self.normalization {
+            Normalization::Symmetric => true,
+            Normalization::DivideByOnes => !transpose,
+            Normalization::None => false,
+        };
+        // diag(K_ii) is symmetric: the same subtraction serves the transpose.
+        let scaling = Scaling {
+            input: scaled_in.then_some(&self.norm[..]),
+            output: scaled_out.then_some(&self.norm[..]),
+            subtract_self: self.exclude_self.then_some(&self.self_weight[..]),
+        };
+        self.lattice.filter_into(q, channels, transpose, &scaling, out, &mut workspace.lattice);
+    }
+}
+
+/// Reusable buffers for [`Kernel::apply_into`].
+#[derive(Debug, Default)]
+pub struct KernelWorkspace<T> {
+    lattice: crate::lattice::Workspace<T>,
+}
+
+/// Features `(x / θ, y / θ)` of every pixel: the smoothness kernel's position space.
+pub fn position_features(width: usize, height: usize, sigma_xy: f32) -> Vec<f32> {
+    let mut f = Vec::with_capacity(width * height * 2);
+    for y in 0..height {
+        for x in 0..width {
+            f.extend([x as f32 / sigma_xy, y as f32 / sigma_xy]);
+        }
+    }
+    f
+}
+
+/// Features `(x / θα, y / θα, r / θβ, g / θβ, b / θβ)`: the appearance kernel's space (pydensecrf's order).
+pub fn bilateral_features(rgb: &[u8], width: usize, height: usize, sigma_xy: f32, sigma_rgb: f32) -> Vec<f32> {
+    let mut f = Vec::with_capacity(width * height * 5);
+    for y in 0..height {
+        for x in 0..width {
+            let p = &rgb[(y * width + x) * 3..(y * width + x) * 3 + 3];
+            f.extend([x as f32 / sigma_xy, y as f32 / sigma_xy]);
+            f.extend(p.iter().map(|&c| c as f32 / sigma_rgb));
+        }
+    }
+    f
+}
+
+/// 3D positions in metres of every pixel from a depth image (0 = missing), for the depth-aware kernels. Pixels
+/// without depth are placed at the frame's median depth on their ray, so they stay connected to their image
+/// neighbours instead of collapsing onto the camera centre.
+pub fn camera_points(
+    depth_m: &[f32],
+    width: usize,
+    height: usize,
+    fx: f32,
+    fy: f32,
+    cx: f32,
+    cy: f32,
+) -> Vec<[f32; 3]> {
+    let mut valid: Vec<f32> = depth_m.iter().copied().filter(|&z| z > 0.0 && z.is_finite()).collect();
+    let median = if valid.is_empty() {
+        1.0
+    } else {
+        let mid = valid.len() / 2;
+        *valid.select_nth_unstable_by(mid, f32::total_cmp).1
+    };
+    let mut points = Vec::with_capacity(width * height);
+    for y in 0..height {
+        for x in 0..width {
+            let z = depth_m[y * width + x];
+            let z = if z > 0.0 && z.is_finite() { z } else { median };
+            points.push([(x as f32 - cx) / fx * z, (y as f32 - cy) / fy * z, z]);
+        }
+    }
+    points
+}
+
+/// Features `(X / θ, Y / θ, Z / θ, r / θβ, g / θβ, b / θβ)`: the depth-aware appearance kernel (the seed's p_i as
+/// "x, y, z"), d = 6.
+pub fn depth_bilateral_features(rgb: &[u8], points: &[[f32; 3]], sigma_xyz: f32, sigma_rgb: f32) -> Vec<f32> {
+    points
+        .iter()
+        .zip(rgb.chunks(3))
+        .flat_map(|(p, c)| {
+            [
+                p[0] / sigma_xyz,
+                p[1] / sigma_xyz,
+                p[2] / sigma_xyz,
+                c[0] as f32 / sigma_rgb,
+                c[1] as f32 / sigma_rgb,
+                c[2] as f32 / sigma_rgb,
+            ]
+        })
+        .collect()
+}
+
+/// Features `(X / θ, Y / θ, Z / θ)`: the depth-aware smoothness kernel, d = 3.
+pub fn point_features(points: &[[f32; 3]], sigma_xyz: f32) -> Vec<f32> {
+    points.iter().flat_map(|p| p.map(|v| v / sigma_xyz)).collect()
+}

@@ -1,0 +1,474 @@
+//! The permutohedral lattice (Adams, Baek & Davis 2010): fast high-dimensional Gaussian filtering by splatting
+//! values onto the vertices of the enclosing simplices of a lattice, blurring along its d + 1 axes, and slicing
+//! back. This follows Krähenbühl's implementation (the one inside pydensecrf) step for step, so that results agree
+//! with it: the same feature scaling, rounding to the nearest remainder-0 point, barycentric weights, the
+//! `[0.5, 1, 0.5]` blur and the final scaling by `1 / (1 + 2^-d)`.
+//!
+//! Splat, blur and slice all run in parallel without atomics (the splat into one lattice buffer per thread); values
+//! are vectorised over the value dimension (the classes).
+
+use std::collections::HashMap;
+use std::hash::{BuildHasherDefault, Hasher};
+
+use rayon::prelude::*;
+
+use crate::real::Real;
+use crate::CrfError;
+
+/// Largest feature dimension supported (lattice keys pack 16 coordinates).
+pub const MAX_DIM: usize = 16;
+
+const NONE: u32 = u32::MAX;
+
+/// A lattice point's coordinates (the first d of d + 1; the last is implied by the zero sum), four i16 per word.
+#[derive(Clone, Copy, PartialEq, Eq, Hash)]
+struct Key<const W: usize>([u64; W]);
+
+impl<const W: usize> Key<W> {
+    fn from_coords(c: &[i16]) -> Self {
+        let mut words = [0u64; W];
+        for (i, &v) in c.iter().enumerate() {
+            words[i / 4] |= (v as u16 as u64) << (16 * (i % 4));
+        }
+        Key(words)
+    }
+
+    fn coords(&self, d: usize) -> [i16; MAX_DIM] {
+        let mut c = [0i16; MAX_DIM];
+        for (i, v) in c.iter_mut().enumerate().take(d) {
+            *v = (self.0[i / 4] >> (16 * (i % 4))) as u16 as i16;
+        }
+        c
+    }
+}
+
+/// A fast multiplicative hasher for lattice keys (std's SipHash was a third of the construction time).
+#[derive(Default)]
+struct KeyHasher(u64);
+
+impl Hasher for KeyHasher {
+    fn finish(&self) -> u64 {
+        self.0
+    }
+    fn write(&mut self, bytes: &[u8]) {
+        for chunk in bytes.chunks(8) {
+            let mut word = [0u8; 8];
+            word[..chunk.len()].copy_from_slice(chunk);
+            self.write_u64(u64::from_le_bytes(word));
+        }
+    }
+    fn write_u64(&mut self, v: u64) {
+        self.0 = (self.0.rotate_left(26) ^ v).wrapping_mul(0x9E37_79B9_7F4A_7C15);
+    }
+    fn write_usize(&mut self, v: usize) {
+        self.write_u64(v as u64);
+    }
+}
+
+type KeyMap<const W: usize> = HashMap<Key<W>, u32, BuildHasherDefault<KeyHasher>>;
+
+/// A permutohedral lattice built for one set of per-pixel features; filter any number of value images with it.
+#[derive(Debug, Clone)]
+pub struct Lattice {
+    d: usize,
+    n: usize,
+    m: usize,
+    /// For pixel i and simplex vertex r: the lattice point, at `i * (d + 1) + r`.
+    vertex: Vec<u32>,
+    /// Barycentric weight of that vertex.
+    weight: Vec<f32>,
+    /// Blur neighbours: for axis j and point p, `[n1, n2]` at `j * m + p` (NONE where the lattice has no point).
+    neighbours: Vec<[u32; 2]>,
+}
+
+impl Lattice {
+    /// Builds the lattice for `n = features.len() / d` points with `d`-dimensional features (row-major, one point
+    /// after another). Features are in units of the kernel's standard deviation (position / θ).
+    pub fn new(features: &[f32], d: usize) -> Result<Self, CrfError> {
+        if d == 0 || d > MAX_DIM {
+            return Err(CrfError::Invalid(format!("feature dimension {d} outside 1..={MAX_DIM}")));
+        }
+        if !features.len().is_multiple_of(d) || features.is_empty() {
+            return Err(CrfError::Invalid(format!(
+                "{} feature values are not a whole number of {d}-vectors",
+                features.len()
+            )));
+        }
+        if let Some(i) = features.iter().position(|f| !f.is_finite()) {
+            return Err(CrfError::Invalid(format!("feature {} of point {} is not finite", i % d, i / d)));
+        }
+        match d.div_ceil(4) {
+            1 => Self::build::<1>(features, d),
+            2 => Self::build::<2>(features, d),
+            3 => Self::build::<3>(features, d),
+            _ => Self::build::<4>(features, d),
+        }
+    }
+
+    fn build<const W: usize>(features: &[f32], d: usize) -> Result<Self, CrfError> {
+        let n = features.len() / d;
+        let v = d + 1;
+        // Enclosing simplex of every point, in parallel, straight into flat arrays.
+        let mut keys = vec![Key::<W>([0; W]); n * v];
+        let mut weight = vec![0f32; n * v];
+        keys.par_chunks_mut(v)
+            .zip(weight.par_chunks_mut(v))
+            .zip(features.par_chunks(d))
+            .with_min_len(1024)
+            .try_for_each(|((k, w), f)| {
+                let (coords, bary) = simplex(f, d)?;
+                for r in 0..v {
+                    k[r] = Key::from_coords(&coords[r][..d]);
+                    w[r] = bary[r];
+                }
+                Ok::<(), CrfError>(())
+            })?;
+        // Number the distinct lattice points in order of first appearance (deterministic, thread-independent).
+        let mut index = KeyMap::<W>::with_capacity_and_hasher(n, Default::default());
+        let mut point_keys: Vec<Key<W>> = Vec::with_capacity(n);
+        let vertex: Vec<u32> = keys
+            .iter()
+            .map(|key| {
+                let next = point_keys.len() as u32;
+                *index.entry(*key).or_insert_with(|| {
+                    point_keys.push(*key);
+                    next
+                })
+            })
+            .collect();
+        drop(keys);
+        let m = point_keys.len();
+        // Neighbours along axis j: the key moved by +d on j and −1 elsewhere (n1), and the opposite (n2).
+        let mut neighbours = vec![[NONE; 2]; v * m];
+        neighbours.par_chunks_mut(m).enumerate().for_each(|(j, row)| {
+            row.par_iter_mut().with_min_len(4096).zip(point_keys.par_iter()).for_each(|(out, key)| {
+                let c = key.coords(d);
+                let (mut n1, mut n2) = ([0i16; MAX_DIM], [0i16; MAX_DIM]);
+                for k in 0..d {
+                    n1[k] = c[k].wrapping_sub(1);
+                    n2[k] = c[k].wrapping_add(1);
+                }
+                if j < d {
+                    n1[j] = c[j].wrapping_add(d as i16);
+                    n2[j] = c[j].wrapping_sub(d as i16);
+                }
+                let find = |c: &[i16]| index.get(&Key::<W>::from_coords(&c[..d])).copied().unwrap_or(NONE);
+                *out = [find(&n1), find(&n2)];
+            });
+        });
+        Ok(Lattice { d, n, m, vertex, weight, neighbours })
+    }
+
+    /// Number of points filtered.
+    pub fn len(&self) -> usize {
+        self.n
+    }
+
+    /// Whether there are no points (never: construction refuses empty input).
+    pub fn is_empty(&self) -> bool {
+        self.n == 0
+    }
+
+    /// Number of lattice points.
+    pub fn lattice_points(&self) -> usize {
+        self.m
+    }
+
+    /// Feature dimension.
+    pub fn dim(&self) -> usize {
+        self.d
+    }
+
+    /// The filter's weight of each point on itself, `K_ii` (the diagonal of the filter as a matrix), exactly.
+    /// With `K = α Sᵀ B_d ⋯ B_0 S` and each axis blur `B_j` symmetric, the weight between two vertices u, v of a
+    /// point's simplex is `⟨B_h ⋯ B_0 e_u, B_{h+1} ⋯ B_d e_v⟩` for a middle axis h: two small sparse expansions along
+    /// the stored neighbours, computed once per distinct simplex. Then `K_ii = α bᵀ B_simplex b` with b the point's
+    /// barycentric weights. Used to take a pixel's message to itself out of the mean-field update.
+    pub fn self_weights(&self) -> Vec<f32> {
+        let d = self.d;
+        let h = d / 2;
+        let alpha = 1.0 / (1.0 + 2f64.powi(-(d as i32)));
+        // Sparse expansion of a unit vector at `p` through the blur axes `axes`, as (point, weight) sorted by point.
+        let expand = |p: u32, axes: &mut dyn Iterator<Item = usize>| -> Vec<(u32, f64)> {
+            let mut v = vec![(p, 1.0f64)];
+            for j in axes {
+                let mut next = Vec::with_capacity(v.len() * 3);
+                for &(q, w) in &v {
+                    next.push((q, w));
+                    for &r in &self.neighbours[j * self.m + q as usize] {
+                        if r != NONE {
+                            next.push((r, 0.5 * w));
+                        }
+                    }
+                }
+                next.sort_unstable_by_key(|e| e.0);
+                next.dedup_by(|a, b| {
+                    if a.0 == b.0 {
+                        b.1 += a.1;
+                        true
+                    } else {
+                        false
+                    }
+                });
+                v = next;
+            }
+            v
+        };
+        let sparse_dot = |a: &[(u32, f64)], b: &[(u32, f64)]| {
+            let (mut i, mut j, mut sum) = (0, 0, 0.0);
+            while i < a.len() && j < b.len() {
+                match a[i].0.cmp(&b[j].0) {
+                    std::cmp::Ordering::Less => i += 1,
+                    std::cmp::Ordering::Greater => j += 1,
+                    std::cmp::Ordering::Equal => {
+                        sum += a[i].1 * b[j].1;
+                        i += 1;
+                        j += 1;
+                    }
+                }
+            }
+            sum
+        };
+        // The block B_simplex of a point, by its vertex list.
+        let block = |vertices: &[u32]| -> Vec<f64> {
+            let low: Vec<Vec<(u32, f64)>> = vertices.iter().map(|&v| expand(v, &mut (0..=h))).collect();
+            let high: Vec<Vec<(u32, f64)>> = vertices.iter().map(|&v| expand(v, &mut (h + 1..=d).rev())).collect();
+            let mut b = vec![0.0; (d + 1) * (d + 1)];
+            for r in 0..=d {
+                for s in 0..=d {
+                    b[r * (d + 1) + s] = sparse_dot(&low[r], &high[s]);
+                }
+            }
+            b
+        };
+        // Distinct simplices, in order of first appearance (pixels in smooth regions share them).
+        let mut simplices: HashMap<&[u32], usize> = HashMap::new();
+        let mut first: Vec<usize> = Vec::new();
+        let which: Vec<usize> = self
+            .vertex
+            .chunks(d + 1)
+            .enumerate()
+            .map(|(i, v)| {
+                *simplices.entry(v).or_insert_with(|| {
+                    first.push(i);
+                    first.len() - 1
+                })
+            })
+            .collect();
+        let blocks: Vec<Vec<f64>> =
+            first.par_iter().map(|&i| block(&self.vertex[i * (d + 1)..(i + 1) * (d + 1)])).collect();
+        (0..self.n)
+            .into_par_iter()
+            .map(|i| {
+                let b = &self.weight[i * (d + 1)..(i + 1) * (d + 1)];
+                let m = &blocks[which[i]];
+                let mut sum = 0.0;
+                for r in 0..=d {
+                    for s in 0..=d {
+                        sum += b[r] as f64 * m[r * (d + 1) + s] * b[s] as f64;
+                    }
+                }
+                (alpha * sum) as f32
+            })
+            .collect()
+    }
+
+    /// Filters `input` (n points × `channels` values, interleaved) with the Gaussian of unit standard deviation in
+    /// feature space. `reverse` runs the blur axes in the opposite order, which makes it the exact adjoint
+    /// (transpose) of the forward filter: ⟨K x, y⟩ = ⟨x, Kᵀ y⟩.
+    pub fn filter<T: Real>(&self, input: &[T], channels: usize, reverse: bool) -> Vec<T> {
+        let mut out = vec![T::ZERO; self.n * channels];
+        self.filter_into(input, channels, reverse, &Scaling::default(), &mut out, &mut Workspace::default());
+        out
+    }
+
+    /// `out = s_out ⊙ (K (s_in ⊙ x) − w_self ⊙ s_in ⊙ x)` with the optional per-point factors of `scaling` folded
+    /// into the splat and slice, reusing `workspace`'s buffers (mean-field calls this every iteration; separate
+    /// scaling passes and fresh lattice-sized buffers cost as much as the filtering itself).
+    pub fn filter_into<T: Real>(
+        &self,
+        input: &[T],
+        channels: usize,
+        reverse: bool,
+        scaling: &Scaling,
+        out: &mut [T],
+        workspace: &mut Workspace<T>,
+    ) {
+        assert_eq!(input.len(), self.n * channels, "input must hold n × channels values"); // caller invariant
+        assert_eq!(out.len(), self.n * channels, "output must hold n × channels values"); // caller invariant
+        let (d, m, c, n) = (self.d, self.m, channels, self.n);
+        // Splat in pixel order (sequential reads of the large input), each thread into its own lattice buffer,
+        // then add the buffers up: no atomics, and the writes stay inside the small lattice.
+        let parts = rayon::current_num_threads().max(1);
+        let chunk = n.div_ceil(parts);
+        workspace.partial.resize_with(parts, Vec::new);
+        workspace.partial.par_iter_mut().enumerate().for_each(|(t, buffer)| {
+            buffer.clear();
+            buffer.resize(m * c, T::ZERO);
+            for i in t * chunk..((t + 1) * chunk).min(n) {
+                let x = &input[i * c..i * c + c];
+                let s = scaling.input.map_or(1.0, |f| f[i]);
+                for r in 0..=d {
+                    let e = i * (d + 1) + r;
+                    let p = self.vertex[e] as usize;
+                    axpy(&mut buffer[p * c..p * c + c], T::from_f32(self.weight[e] * s), x);
+                }
+            }
+        });
+        workspace.a.resize(m * c, T::ZERO);
+        workspace.b.resize(m * c, T::ZERO);
+        let (mut values, mut next) = (std::mem::take(&mut workspace.a), std::mem::take(&mut workspace.b));
+        {
+            let partial = &workspace.partial;
+            values.par_chunks_mut(4096).enumerate().for_each(|(k, v)| {
+                let (offset, len) = (k * 4096, v.len());
+                v.copy_from_slice(&partial[0][offset..offset + len]);
+                for other in &partial[1..] {
+                    for (a, &b) in v.iter_mut().zip(&other[offset..offset + len]) {
+                        *a += b;
+                    }
+                }
+            });
+        }
+        let half = T::from_f64(0.5);
+        for step in 0..=d {
+            let j = if reverse { d - step } else { step };
+            let neighbours = &self.neighbours[j * m..(j + 1) * m];
+            let old = &values;
+            next.par_chunks_mut(c).with_min_len(512).zip(neighbours.par_iter()).enumerate().for_each(
+                |(p, (acc, pair))| {
+                    acc.copy_from_slice(&old[p * c..p * c + c]);
+                    for &q in pair {
+                        if q != NONE {
+                            axpy(acc, half, &old[q as usize * c..q as usize * c + c]);
+                        }
+                    }
+                },
+            );
+            std::mem::swap(&mut values, &mut next);
+        }
+        let alpha = T::from_f64(1.0 / (1.0 + 2f64.powi(-(d as i32))));
+        out.par_chunks_mut(c).with_min_len(512).enumerate().for_each(|(i, o)| {
+            o.fill(T::ZERO);
+            for r in 0..=d {
+                let e = i * (d + 1) + r;
+                let p = self.vertex[e] as usize;
+                axpy(o, T::from_f32(self.weight[e]) * alpha, &values[p * c..p * c + c]);
+            }
+            let s_in = scaling.input.map_or(1.0, |f| f[i]);
+            if let Some(w) = scaling.subtract_self {
+                axpy(o, -T::from_f32(w[i] * s_in), &input[i * c..i * c + c]);
+            }
+            if let Some(s_out) = scaling.output {
+                let s = T::from_f32(s_out[i]);
+                o.iter_mut().for_each(|v| *v = *v * s);
+            }
+        });
+        workspace.a = values;
+        workspace.b = next;
+    }
+}
+
+/// Optional per-point factors applied around the filter (see [`Lattice::filter_into`]).
+#[derive(Debug, Clone, Copy, Default)]
+pub struct Scaling<'a> {
+    /// Multiplies the input of each point.
+    pub input: Option<&'a [f32]>,
+    /// Multiplies the output of each point.
+    pub output: Option<&'a [f32]>,
+    /// Each point's own weight, subtracted (to exclude self messages).
+    pub subtract_self: Option<&'a [f32]>,
+}
+
+/// Reusable lattice-sized buffers for [`Lattice::filter_into`].
+#[derive(Debug, Default)]
+pub struct Workspace<T> {
+    a: Vec<T>,
+    b: Vec<T>,
+    partial: Vec<Vec<T>>,
+}
+
+/// `out += w · x`.
+#[inline(always)]
+fn axpy<T: Real>(out: &mut [T], w: T, x: &[T]) {
+    for (o, &v) in out.iter_mut().zip(x) {
+        *o += w * v;
+    }
+}
+
+/// The d + 1 lattice points of the simplex enclosing feature `f`, and their barycentric weights.
+#[allow(clippy::needless_range_loop)] // the index arithmetic follows the paper's notation
+fn simplex(f: &[f32], d: usize) -> Result<([[i16; MAX_DIM]; MAX_DIM + 1], [f32; MAX_DIM + 1]), CrfError> {
+    // Elevate onto the hyperplane of zero coordinate sum (Adams et al. p. 5), with the scaling that makes the
+    // lattice's blur a unit-variance Gaussian.
+    let mut elevated = [0f32; MAX_DIM + 1];
+    let mut sum = 0f32;
+    for j in (1..=d).rev() {
+        let scale = (d as f32 + 1.0) * (2.0f32 / 3.0).sqrt() / ((j as f32) * (j as f32 + 1.0)).sqrt();
+        let cf = f[j - 1] * scale;
+        elevated[j] = sum - j as f32 * cf;
+        sum += cf;
+    }
+    elevated[0] = sum;
+    // The nearest remainder-0 lattice point, by rounding.
+    let down = 1.0 / (d as f32 + 1.0);
+    let up = d as f32 + 1.0;
+    let mut rem0 = [0f32; MAX_DIM + 1];
+    let mut total = 0i32;
+    for i in 0..=d {
+        let v = down * elevated[i];
+        let (hi, lo) = (v.ceil() * up, v.floor() * up);
+        rem0[i] = if hi - elevated[i] < elevated[i] - lo { hi } else { lo };
+        total += (rem0[i] * down).round() as i32;
+    }
+    // Rank of each coordinate's remainder (the permutation that names the simplex).
+    let mut rank = [0i32; MAX_DIM + 1];
+    for i in 0..d {
+        let di = elevated[i] - rem0[i];
+        for j in i + 1..=d {
+            if di < elevated[j] - rem0[j] {
+                rank[i] += 1;
+            } else {
+                rank[j] += 1;
+            }
+        }
+    }
+    // Bring the point back onto the plane when the rounding left it off.
+    for i in 0..=d {
+        rank[i] += total;
+        if rank[i] < 0 {
+            rank[i] += d as i32 + 1;
+            rem0[i] += d as f32 + 1.0;
+        } else if rank[i] > d as i32 {
+            rank[i] -= d as i32 + 1;
+            rem0[i] -= d as f32 + 1.0;
+        }
+    }
+    // Barycentric coordinates (p. 10).
+    let mut bary = [0f32; MAX_DIM + 2];
+    for i in 0..=d {
+        let v = (elevated[i] - rem0[i]) * down;
+        let r = rank[i] as usize;
+        bary[d - r] += v;
+        bary[d - r + 1] -= v;
+    }
+    bary[0] += 1.0 + bary[d + 1];
+    let mut keys = [[0i16; MAX_DIM]; MAX_DIM + 1];
+    let mut weights = [0f32; MAX_DIM + 1];
+    for remainder in 0..=d {
+        for i in 0..d {
+            // The canonical simplex's vertex `remainder`, permuted by rank.
+            let r = rank[i] as usize;
+            let offset = if r <= d - remainder { remainder as f32 } else { remainder as f32 - (d as f32 + 1.0) };
+            let coordinate = rem0[i] + offset;
+            if coordinate.abs() > i16::MAX as f32 {
+                return Err(CrfError::Invalid(format!(
+                    "feature values too large for the lattice ({coordinate}); divide positions by their sigma"
+                )));
+            }
+            keys[remainder][i] = coordinate as i16;
+        }
+        weights[remainder] = bary[remainder];
+    }
+    Ok((keys, weights))
+}

@@ -1,0 +1,180 @@
+//! Dense CRF for matfusion: the permutohedral lattice (Adams, Baek & Davis 2010), mean-field inference of a fully
+//! connected CRF (Krähenbühl & Koltun 2011) as the seed's Algorithm 1 and CRF-RNN (Zheng et al. 2015) run it, and
+//! the backward pass through all iterations that the CRF-RNN layer needs. No deep-learning framework here.
+//!
+//! Public entry points take class values planar (`[class][pixel]`, matfusion's layout for probabilities);
+//! internally values are pixel-major so the lattice vectorises over classes.
+#![deny(missing_docs)]
+
+pub mod kernel;
+pub mod lattice;
+pub mod meanfield;
+pub mod real;
+
+use serde::{Deserialize, Serialize};
+
+pub use kernel::{Kernel, Normalization};
+pub use lattice::Lattice;
+pub use meanfield::{ClassMatrix, CrfGradients, DenseCrf, MeanFieldTrace, PairwiseTerm};
+pub use real::Real;
+
+/// Errors of the dense CRF: inputs that do not fit together or are not finite.
+#[derive(Debug, thiserror::Error)]
+pub enum CrfError {
+    /// An input is malformed (sizes, NaN, zero labels).
+    #[error("{0}")]
+    Invalid(String),
+}
+
+/// The depth-aware variant: positions are 3D points (metres) from a depth image instead of pixel coordinates.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct DepthPositions {
+    /// Depth in metres per pixel (0 = missing).
+    pub depth_m: Vec<f32>,
+    /// Focal length x, pixels.
+    pub fx: f32,
+    /// Focal length y, pixels.
+    pub fy: f32,
+    /// Principal point x.
+    pub cx: f32,
+    /// Principal point y.
+    pub cy: f32,
+}
+
+/// Parameters of the two-kernel CRF of the seed's eq. 3, in pydensecrf's names and defaults.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
+pub struct DenseCrfConfig {
+    /// Mean-field iterations.
+    pub iterations: usize,
+    /// Smoothness kernel θγ, pixels.
+    pub sxy_gauss: f32,
+    /// Smoothness kernel weight w2.
+    pub compat_gauss: f32,
+    /// Appearance kernel θα, pixels.
+    pub sxy_bilateral: f32,
+    /// Appearance kernel θβ, colour units.
+    pub srgb: f32,
+    /// Appearance kernel weight w1.
+    pub compat_bilateral: f32,
+    /// Depth-aware variant: θα in metres (replaces `sxy_bilateral`).
+    pub xyz_bilateral: f32,
+    /// Depth-aware variant: θγ in metres (replaces `sxy_gauss`).
+    pub xyz_gauss: f32,
+    /// Kernel normalisation.
+    pub normalization: Normalization,
+    /// Leave each pixel's message to itself out (Algorithm 1's j ≠ i); pydensecrf keeps it.
+    pub exclude_self: bool,
+}
+
+impl Default for DenseCrfConfig {
+    fn default() -> Self {
+        DenseCrfConfig {
+            iterations: 5,
+            sxy_gauss: 3.0,
+            compat_gauss: 3.0,
+            sxy_bilateral: 80.0,
+            srgb: 13.0,
+            compat_bilateral: 10.0,
+            xyz_bilateral: 0.3,
+            xyz_gauss: 0.01,
+            normalization: Normalization::Symmetric,
+            exclude_self: false,
+        }
+    }
+}
+
+impl DenseCrfConfig {
+    /// The Potts CRF of this configuration for an RGB image (`rgb`: width × height × 3), with the depth-aware
+    /// positions when `depth` is given.
+    pub fn build(
+        &self,
+        rgb: &[u8],
+        width: usize,
+        height: usize,
+        classes: usize,
+        depth: Option<&DepthPositions>,
+    ) -> Result<DenseCrf, CrfError> {
+        let n = width * height;
+        if n == 0 || rgb.len() != n * 3 {
+            return Err(CrfError::Invalid(format!("image has {} values, expected {width}×{height}×3", rgb.len())));
+        }
+        if classes == 0 {
+            return Err(CrfError::Invalid("zero labels".into()));
+        }
+        let positive = [self.sxy_gauss, self.sxy_bilateral, self.srgb];
+        if positive.iter().any(|&s| !(s.is_finite() && s > 0.0)) {
+            return Err(CrfError::Invalid("kernel standard deviations must be positive".into()));
+        }
+        let (smooth, appearance, smooth_dim, appearance_dim) = match depth {
+            None => (
+                kernel::position_features(width, height, self.sxy_gauss),
+                kernel::bilateral_features(rgb, width, height, self.sxy_bilateral, self.srgb),
+                2,
+                5,
+            ),
+            Some(d) => {
+                if d.depth_m.len() != n {
+                    return Err(CrfError::Invalid(format!("depth has {} pixels, image {n}", d.depth_m.len())));
+                }
+                let points = kernel::camera_points(&d.depth_m, width, height, d.fx, d.fy, d.cx, d.cy);
+                (
+                    kernel::point_features(&points, self.xyz_gauss),
+                    kernel::depth_bilateral_features(rgb, &points, self.xyz_bilateral, self.srgb),
+                    3,
+                    6,
+                )
+            }
+        };
+        let terms = vec![
+            PairwiseTerm {
+                kernel: Kernel::new(&smooth, smooth_dim, self.normalization, self.exclude_self)?,
+                weight: ClassMatrix::scaled_identity(classes, self.compat_gauss as f64),
+            },
+            PairwiseTerm {
+                kernel: Kernel::new(&appearance, appearance_dim, self.normalization, self.exclude_self)?,
+                weight: ClassMatrix::scaled_identity(classes, self.compat_bilateral as f64),
+            },
+        ];
+        DenseCrf::new(classes, terms, ClassMatrix::potts(classes, 1.0))
+    }
+}
+
+/// Planar `[class][pixel]` to pixel-major `[pixel][class]`.
+pub fn planar_to_interleaved<T: Copy + Default>(planar: &[T], classes: usize) -> Vec<T> {
+    let n = planar.len() / classes.max(1);
+    let mut out = vec![T::default(); planar.len()];
+    for c in 0..classes {
+        for i in 0..n {
+            out[i * classes + c] = planar[c * n + i];
+        }
+    }
+    out
+}
+
+/// Pixel-major `[pixel][class]` to planar `[class][pixel]`.
+pub fn interleaved_to_planar<T: Copy + Default>(interleaved: &[T], classes: usize) -> Vec<T> {
+    let n = interleaved.len() / classes.max(1);
+    let mut out = vec![T::default(); interleaved.len()];
+    for i in 0..n {
+        for c in 0..classes {
+            out[c * n + i] = interleaved[i * classes + c];
+        }
+    }
+    out
+}
+
+/// Mean-field inference on planar energies `unary` (L × n, −log p): returns Q planar (L × n) and the argmax labels.
+pub fn infer(crf: &DenseCrf, unary_planar: &[f32], iterations: usize) -> Result<(Vec<f32>, Vec<i32>), CrfError> {
+    let l = crf.classes();
+    let unary = planar_to_interleaved(unary_planar, l);
+    let q = crf.marginals(&unary, iterations)?;
+    let labels = q
+        .chunks(l)
+        .map(|row| {
+            row.iter().enumerate().fold((0usize, f32::NEG_INFINITY), |b, (i, &v)| if v > b.1 { (i, v) } else { b }).0
+                as i32
+        })
+        .collect();
+    Ok((interleaved_to_planar(&q, l), labels))
+}

@@ -1,0 +1,442 @@
+//! Mean-field inference of a fully connected CRF (Krähenbühl & Koltun 2011), as the seed's Algorithm 1 and
+//! CRF-RNN (Zheng et al. 2015) write it, with the backward pass through all iterations.
+//!
+//! Per iteration t, with `Q⁰ = softmax(−U)`:
+//! message passing `M_k = K̃_k Q^{t−1}` for each kernel k, weighting `P = Σ_k W_k M_k` (per pixel, W_k an L×L
+//! matrix — CRF-RNN's 1×1 convolution; Potts: `w_k I`), compatibility transform `C = μ P` (μ an L×L matrix; Potts:
+//! `μ = 1 − I`), unary addition `Z = −U − C`, normalisation `Q^t = softmax(Z)`.
+//! Values are stored pixel-major (n × L) inside this module; the public entry points in `lib.rs` take the planar
+//! `[class][pixel]` layout.
+
+use rayon::prelude::*;
+
+use crate::kernel::{Kernel, KernelWorkspace};
+use crate::real::Real;
+use crate::CrfError;
+
+/// An L×L class matrix, with the structure that allows O(L) application recognised once.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ClassMatrix {
+    classes: usize,
+    values: Vec<f64>,
+    structure: Structure,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq)]
+enum Structure {
+    /// `a I`.
+    Scaled(f64),
+    /// `a (1 1ᵀ − I)`.
+    Potts(f64),
+    Full,
+}
+
+impl ClassMatrix {
+    /// From row-major values.
+    pub fn new(classes: usize, values: Vec<f64>) -> Result<Self, CrfError> {
+        if values.len() != classes * classes {
+            return Err(CrfError::Invalid(format!(
+                "class matrix needs {} values, has {}",
+                classes * classes,
+                values.len()
+            )));
+        }
+        if values.iter().any(|v| !v.is_finite()) {
+            return Err(CrfError::Invalid("class matrix has a non-finite value".into()));
+        }
+        let at = |i: usize, j: usize| values[i * classes + j];
+        let diag = at(0, 0);
+        let off = if classes > 1 { at(0, 1) } else { 0.0 };
+        let all = |f: &dyn Fn(usize, usize) -> bool| (0..classes).all(|i| (0..classes).all(|j| f(i, j)));
+        let structure = if all(&|i, j| at(i, j) == if i == j { diag } else { 0.0 }) {
+            Structure::Scaled(diag)
+        } else if all(&|i, j| at(i, j) == if i == j { 0.0 } else { off }) {
+            Structure::Potts(off)
+        } else {
+            Structure::Full
+        };
+        Ok(ClassMatrix { classes, values, structure })
+    }
+
+    /// `a I`.
+    pub fn scaled_identity(classes: usize, a: f64) -> Self {
+        let values = (0..classes * classes).map(|k| if k / classes == k % classes { a } else { 0.0 }).collect();
+        ClassMatrix { classes, values, structure: Structure::Scaled(a) }
+    }
+
+    /// The Potts compatibility `a (1 1ᵀ − I)`: a penalty `a` for neighbours with different labels.
+    pub fn potts(classes: usize, a: f64) -> Self {
+        let values = (0..classes * classes).map(|k| if k / classes == k % classes { 0.0 } else { a }).collect();
+        ClassMatrix { classes, values, structure: Structure::Potts(a) }
+    }
+
+    /// Row-major values.
+    pub fn values(&self) -> &[f64] {
+        &self.values
+    }
+
+    /// `out = A x` (or `Aᵀ x`) for one pixel.
+    fn apply<T: Real>(&self, x: &[T], out: &mut [T], transpose: bool) {
+        let l = self.classes;
+        match self.structure {
+            Structure::Scaled(a) => {
+                let a = T::from_f64(a);
+                for (o, &v) in out.iter_mut().zip(x) {
+                    *o = a * v;
+                }
+            }
+            Structure::Potts(a) => {
+                let a = T::from_f64(a);
+                let sum = x.iter().fold(T::ZERO, |s, &v| s + v);
+                for (o, &v) in out.iter_mut().zip(x) {
+                    *o = a * (sum - v);
+                }
+            }
+            Structure::Full => {
+                for (i, o) in out.iter_mut().enumerate().take(l) {
+                    let mut s = T::ZERO;
+                    for (j, &xj) in x.iter().enumerate().take(l) {
+                        let a = if transpose { self.values[j * l + i] } else { self.values[i * l + j] };
+                        s += T::from_f64(a) * xj;
+                    }
+                    *o = s;
+                }
+            }
+        }
+    }
+}
+
+/// One pairwise term: a kernel and its class weighting `W_k`.
+#[derive(Debug, Clone)]
+pub struct PairwiseTerm {
+    /// The kernel.
+    pub kernel: Kernel,
+    /// `W_k` (Potts: `w_k I`).
+    pub weight: ClassMatrix,
+}
+
+/// A fully connected CRF over n pixels and L classes.
+#[derive(Debug, Clone)]
+pub struct DenseCrf {
+    classes: usize,
+    pixels: usize,
+    terms: Vec<PairwiseTerm>,
+    compatibility: ClassMatrix,
+}
+
+/// The marginals after each iteration, kept for the backward pass.
+#[derive(Debug, Clone)]
+pub struct MeanFieldTrace<T> {
+    /// `Q⁰ … Q^T`, each n × L (pixel-major).
+    pub q: Vec<Vec<T>>,
+}
+
+/// Gradients of a loss with respect to the CRF's inputs and parameters.
+#[derive(Debug, Clone)]
+pub struct CrfGradients<T> {
+    /// ∂L/∂U, n × L (pixel-major).
+    pub unary: Vec<T>,
+    /// ∂L/∂W_k, row-major L×L per term.
+    pub weights: Vec<Vec<f64>>,
+    /// ∂L/∂μ, row-major L×L.
+    pub compatibility: Vec<f64>,
+}
+
+/// Softmax of each pixel's L values, in place.
+fn softmax_rows<T: Real>(z: &mut [T], classes: usize) {
+    z.par_chunks_mut(classes).with_min_len(512).for_each(softmax_row);
+}
+
+/// Softmax of one pixel's values, in place, with the maximum subtracted for stability.
+#[inline]
+fn softmax_row<T: Real>(row: &mut [T]) {
+    let max = row.iter().fold(row[0], |m, &v| if v > m { v } else { m });
+    // Separate passes: the exponentials vectorise only without the running sum in the same loop.
+    for v in row.iter_mut() {
+        *v = (*v - max).exp_nonpositive();
+    }
+    let sum = row.iter().fold(T::ZERO, |s, &v| s + v);
+    let inv = T::ONE / sum;
+    row.iter_mut().for_each(|v| *v = *v * inv);
+}
+
+impl DenseCrf {
+    /// A CRF with the given terms and compatibility.
+    pub fn new(classes: usize, terms: Vec<PairwiseTerm>, compatibility: ClassMatrix) -> Result<Self, CrfError> {
+        if classes == 0 {
+            return Err(CrfError::Invalid("a CRF needs at least one label".into()));
+        }
+        let pixels = terms.first().map_or(0, |t| t.kernel.len());
+        if terms.iter().any(|t| t.kernel.len() != pixels || t.weight.classes != classes)
+            || compatibility.classes != classes
+        {
+            return Err(CrfError::Invalid("pairwise terms disagree in pixels or classes".into()));
+        }
+        Ok(DenseCrf { classes, pixels, terms, compatibility })
+    }
+
+    /// Number of labels.
+    pub fn classes(&self) -> usize {
+        self.classes
+    }
+
+    /// Number of pixels (0 without pairwise terms: then any size is accepted).
+    pub fn pixels(&self) -> usize {
+        self.pixels
+    }
+
+    /// The terms.
+    pub fn terms(&self) -> &[PairwiseTerm] {
+        &self.terms
+    }
+
+    /// The compatibility matrix μ.
+    pub fn compatibility(&self) -> &ClassMatrix {
+        &self.compatibility
+    }
+
+    fn check_unary<T: Real>(&self, unary: &[T]) -> Result<(), CrfError> {
+        let l = self.classes;
+        if !unary.len().is_multiple_of(l) || (self.pixels > 0 && unary.len() != self.pixels * l) {
+            return Err(CrfError::Invalid(format!(
+                "unary has {} values; expected {} pixels × {l} labels",
+                unary.len(),
+                self.pixels
+            )));
+        }
+        if let Some(i) = unary.iter().position(|v| !v.is_finite()) {
+            return Err(CrfError::Invalid(format!("unary of pixel {} label {} is not finite", i / l, i % l)));
+        }
+        Ok(())
+    }
+
+    /// The messages `M_k = K̃_k Q` of every term, into `messages`.
+    fn messages_into<T: Real>(&self, q: &[T], messages: &mut [Vec<T>], workspace: &mut KernelWorkspace<T>) {
+        for (term, m) in self.terms.iter().zip(messages.iter_mut()) {
+            m.resize(q.len(), T::ZERO);
+            term.kernel.apply_into(q, self.classes, false, m, workspace);
+        }
+    }
+
+    /// `P = Σ_k W_k M_k` for pixel i, into `p`.
+    fn weighted_messages<T: Real>(&self, messages: &[Vec<T>], i: usize, p: &mut [T], tmp: &mut [T]) {
+        let l = self.classes;
+        p.fill(T::ZERO);
+        for (term, m) in self.terms.iter().zip(messages) {
+            term.weight.apply(&m[i * l..(i + 1) * l], tmp, false);
+            for (a, &b) in p.iter_mut().zip(tmp.iter()) {
+                *a += b;
+            }
+        }
+    }
+
+    /// Runs `iterations` mean-field steps from `unary` (n × L energies, pixel-major); returns every Q.
+    pub fn forward<T: Real>(&self, unary: &[T], iterations: usize) -> Result<MeanFieldTrace<T>, CrfError> {
+        self.check_unary(unary)?;
+        let mut qs = vec![initial_marginals(unary, self.classes)];
+        let mut state = IterationState::new(self.terms.len());
+        for _ in 0..iterations {
+            let mut next = vec![T::ZERO; unary.len()];
+            self.step(unary, qs.last().expect("Q⁰ is always there"), &mut next, &mut state); // invariant
+            qs.push(next);
+        }
+        Ok(MeanFieldTrace { q: qs })
+    }
+
+    /// The marginals after `iterations` steps, keeping only two buffers (inference without a backward pass).
+    pub fn marginals<T: Real>(&self, unary: &[T], iterations: usize) -> Result<Vec<T>, CrfError> {
+        self.check_unary(unary)?;
+        let mut q = initial_marginals(unary, self.classes);
+        let mut next = vec![T::ZERO; unary.len()];
+        let mut state = IterationState::new(self.terms.len());
+        for _ in 0..iterations {
+            self.step(unary, &q, &mut next, &mut state);
+            std::mem::swap(&mut q, &mut next);
+        }
+        Ok(q)
+    }
+
+    /// One mean-field step from `q` into `next`: message passing, then one fused pass per pixel for weighting,
+    /// compatibility, unary and softmax.
+    fn step<T: Real>(&self, unary: &[T], q: &[T], next: &mut [T], state: &mut IterationState<T>) {
+        let l = self.classes;
+        self.messages_into(q, &mut state.messages, &mut state.workspace);
+        let messages = &state.messages;
+        // Potts model with scalar kernel weights (pydensecrf's, and every CRF before training): O(L) per pixel.
+        let scalar_weights: Option<Vec<T>> = self
+            .terms
+            .iter()
+            .map(|t| match t.weight.structure {
+                Structure::Scaled(w) => Some(T::from_f64(w)),
+                _ => None,
+            })
+            .collect();
+        let potts = match self.compatibility.structure {
+            Structure::Potts(a) => Some(T::from_f64(a)),
+            _ => None,
+        };
+        next.par_chunks_mut(l).with_min_len(512).enumerate().for_each_init(
+            || vec![T::ZERO; 2 * l],
+            |scratch, (i, z_i)| {
+                let (p, tmp) = scratch.split_at_mut(l);
+                let u_i = &unary[i * l..(i + 1) * l];
+                match (&scalar_weights, potts) {
+                    (Some(w), Some(a)) => {
+                        p.fill(T::ZERO);
+                        for (m, &w_k) in messages.iter().zip(w) {
+                            for (pv, &mv) in p.iter_mut().zip(&m[i * l..(i + 1) * l]) {
+                                *pv += w_k * mv;
+                            }
+                        }
+                        let sum = p.iter().fold(T::ZERO, |s, &v| s + v);
+                        for ((zv, &pv), &u) in z_i.iter_mut().zip(p.iter()).zip(u_i) {
+                            *zv = -u - a * (sum - pv);
+                        }
+                    }
+                    _ => {
+                        self.weighted_messages(messages, i, p, tmp);
+                        self.compatibility.apply(p, z_i, false);
+                        for (zv, &u) in z_i.iter_mut().zip(u_i) {
+                            *zv = -u - *zv;
+                        }
+                    }
+                }
+                softmax_row(z_i);
+            },
+        );
+    }
+
+    /// Backpropagates `grad_q` (∂L/∂Q^T, n × L) through all iterations of `trace`.
+    pub fn backward<T: Real>(&self, trace: &MeanFieldTrace<T>, grad_q: &[T]) -> CrfGradients<T> {
+        let l = self.classes;
+        let n = grad_q.len() / l;
+        let mut grad_unary = vec![T::ZERO; grad_q.len()];
+        let mut grad_weights = vec![vec![0.0f64; l * l]; self.terms.len()];
+        let mut grad_compat = vec![0.0f64; l * l];
+        let mut g = grad_q.to_vec();
+        let mut messages: Vec<Vec<T>> = vec![Vec::new(); self.terms.len()];
+        let mut workspace = KernelWorkspace::default();
+        let mut dp = vec![T::ZERO; grad_q.len()];
+        let mut dm = vec![T::ZERO; grad_q.len()];
+        let mut back = vec![T::ZERO; grad_q.len()];
+        for t in (1..trace.q.len()).rev() {
+            let (q_t, q_prev) = (&trace.q[t], &trace.q[t - 1]);
+            let dz = softmax_backward(q_t, &g, l);
+            for (gu, &d) in grad_unary.iter_mut().zip(&dz) {
+                *gu = *gu - d;
+            }
+            // Recompute this iteration's messages rather than storing them all (memory: n × L per kernel).
+            self.messages_into(q_prev, &mut messages, &mut workspace);
+            // dC = −dZ; dμ = Σ_i dc_i p_iᵀ; dP = μᵀ dC.
+            let compat_grad = dp
+                .par_chunks_mut(l)
+                .with_min_len(256)
+                .enumerate()
+                .fold(
+                    || (vec![0.0f64; l * l], vec![T::ZERO; 3 * l]),
+                    |(mut acc, mut scratch), (i, dp_i)| {
+                        let (dc, rest) = scratch.split_at_mut(l);
+                        let (p, tmp) = rest.split_at_mut(l);
+                        for (c, &d) in dc.iter_mut().zip(&dz[i * l..(i + 1) * l]) {
+                            *c = -d;
+                        }
+                        self.weighted_messages(&messages, i, p, tmp);
+                        outer_add(&mut acc, dc, p);
+                        self.compatibility.apply(dc, dp_i, true);
+                        (acc, scratch)
+                    },
+                )
+                .map(|(acc, _)| acc)
+                .reduce(|| vec![0.0f64; l * l], add_matrices);
+            add_into(&mut grad_compat, &compat_grad);
+            // dW_k = Σ_i dp_i m_k,iᵀ; dM_k = W_kᵀ dP; dQ^{t−1} = Σ_k K̃_kᵀ dM_k.
+            let mut g_prev = vec![T::ZERO; g.len()];
+            for (k, (term, m)) in self.terms.iter().zip(&messages).enumerate() {
+                let weight_grad = dm
+                    .par_chunks_mut(l)
+                    .with_min_len(256)
+                    .enumerate()
+                    .fold(
+                        || vec![0.0f64; l * l],
+                        |mut acc, (i, dm_i)| {
+                            let dp_i = &dp[i * l..(i + 1) * l];
+                            outer_add(&mut acc, dp_i, &m[i * l..(i + 1) * l]);
+                            term.weight.apply(dp_i, dm_i, true);
+                            acc
+                        },
+                    )
+                    .reduce(|| vec![0.0f64; l * l], add_matrices);
+                add_into(&mut grad_weights[k], &weight_grad);
+                term.kernel.apply_into(&dm, l, true, &mut back, &mut workspace);
+                for (a, &b) in g_prev.iter_mut().zip(&back) {
+                    *a += b;
+                }
+            }
+            g = g_prev;
+        }
+        debug_assert_eq!(g.len(), n * l);
+        // Q⁰ = softmax(−U).
+        let dz = softmax_backward(&trace.q[0], &g, l);
+        for (gu, &d) in grad_unary.iter_mut().zip(&dz) {
+            *gu = *gu - d;
+        }
+        CrfGradients { unary: grad_unary, weights: grad_weights, compatibility: grad_compat }
+    }
+}
+
+fn add_matrices(mut a: Vec<f64>, b: Vec<f64>) -> Vec<f64> {
+    add_into(&mut a, &b);
+    a
+}
+
+fn add_into(a: &mut [f64], b: &[f64]) {
+    for (x, &y) in a.iter_mut().zip(b) {
+        *x += y;
+    }
+}
+
+/// Buffers reused across mean-field steps.
+struct IterationState<T> {
+    messages: Vec<Vec<T>>,
+    workspace: KernelWorkspace<T>,
+}
+
+impl<T: Real> IterationState<T> {
+    fn new(terms: usize) -> Self {
+        IterationState { messages: vec![Vec::new(); terms], workspace: KernelWorkspace::default() }
+    }
+}
+
+/// `Q⁰ = softmax(−U)`.
+fn initial_marginals<T: Real>(unary: &[T], classes: usize) -> Vec<T> {
+    let mut q: Vec<T> = unary.iter().map(|&u| -u).collect();
+    softmax_rows(&mut q, classes);
+    q
+}
+
+/// ∂L/∂z of `q = softmax(z)` per pixel: `q ⊙ (g − ⟨g, q⟩)`.
+fn softmax_backward<T: Real>(q: &[T], g: &[T], classes: usize) -> Vec<T> {
+    let mut out = vec![T::ZERO; q.len()];
+    out.par_chunks_mut(classes).with_min_len(512).enumerate().for_each(|(i, o)| {
+        let (q_i, g_i) = (&q[i * classes..(i + 1) * classes], &g[i * classes..(i + 1) * classes]);
+        let dot = q_i.iter().zip(g_i).fold(T::ZERO, |s, (&a, &b)| s + a * b);
+        for ((o, &qv), &gv) in o.iter_mut().zip(q_i).zip(g_i) {
+            *o = qv * (gv - dot);
+        }
+    });
+    out
+}
+
+/// `a += x yᵀ` (row-major L×L, accumulated in f64).
+fn outer_add<T: Real>(a: &mut [f64], x: &[T], y: &[T]) {
+    let l = x.len();
+    for (i, &xi) in x.iter().enumerate() {
+        let xi = xi.to_f64();
+        if xi == 0.0 {
+            continue;
+        }
+        for (j, &yj) in y.iter().enumerate() {
+            a[i * l + j] += xi * yj.to_f64();
+        }
+    }
+}

@@ -1,0 +1,118 @@
+//! The float types the filters run in: f32 for inference, f64 for gradient checks.
+
+use std::ops::{Add, AddAssign, Div, Mul, Neg, Sub};
+
+/// A floating-point element type.
+pub trait Real:
+    Copy
+    + Send
+    + Sync
+    + Default
+    + PartialOrd
+    + std::fmt::Debug
+    + Add<Output = Self>
+    + AddAssign
+    + Sub<Output = Self>
+    + Mul<Output = Self>
+    + Div<Output = Self>
+    + Neg<Output = Self>
+    + 'static
+{
+    /// Zero.
+    const ZERO: Self;
+    /// One.
+    const ONE: Self;
+    /// Conversion from f64.
+    fn from_f64(v: f64) -> Self;
+    /// Conversion to f64.
+    fn to_f64(self) -> f64;
+    /// Conversion from f32.
+    fn from_f32(v: f32) -> Self;
+    /// e^self.
+    fn exp(self) -> Self;
+    /// e^self for self ≤ 0 (softmax after subtracting the maximum), fast: f32 uses a branch-free polynomial that
+    /// the compiler vectorises (relative error below 3e-7, about 2 ulp; `f32::exp` is a libm call per value and was a fifth of
+    /// the inference time); f64 uses `exp` itself, so gradient checks are exact.
+    fn exp_nonpositive(self) -> Self;
+    /// Square root.
+    fn sqrt(self) -> Self;
+    /// Whether finite.
+    fn is_finite(self) -> bool;
+}
+
+macro_rules! impl_real {
+    ($t:ty, $exp_nonpositive:path) => {
+        impl Real for $t {
+            const ZERO: Self = 0.0;
+            const ONE: Self = 1.0;
+            #[inline]
+            fn from_f64(v: f64) -> Self {
+                v as $t
+            }
+            #[inline]
+            fn to_f64(self) -> f64 {
+                self as f64
+            }
+            #[inline]
+            fn from_f32(v: f32) -> Self {
+                v as $t
+            }
+            #[inline]
+            fn exp(self) -> Self {
+                <$t>::exp(self)
+            }
+            #[inline(always)]
+            fn exp_nonpositive(self) -> Self {
+                $exp_nonpositive(self)
+            }
+            #[inline]
+            fn sqrt(self) -> Self {
+                <$t>::sqrt(self)
+            }
+            #[inline]
+            fn is_finite(self) -> bool {
+                <$t>::is_finite(self)
+            }
+        }
+    };
+}
+
+impl_real!(f32, exp_f32_nonpositive);
+impl_real!(f64, f64::exp);
+
+/// e^x for x ≤ 0 by range reduction x = k ln 2 + r, |r| ≤ ln 2 / 2, and a degree-6 polynomial for e^r. Written
+/// without casts or NaN-aware min/max so that the compiler vectorises loops over it: k is rounded by adding
+/// 1.5·2^23, whose float bits then hold k as an integer, and 2^k is built from those bits.
+#[inline(always)]
+fn exp_f32_nonpositive(x: f32) -> f32 {
+    const SHIFT: f32 = 12_582_912.0;
+    let x = if x < -87.0 { -87.0 } else { x };
+    let t = x * std::f32::consts::LOG2_E + SHIFT;
+    let k = t - SHIFT;
+    let r = x - k * 0.693_145_75 - k * 1.428_606_8e-6;
+    let p = 1.0
+        + r * (1.0 + r * (0.5 + r * (0.166_666_67 + r * (0.041_666_668 + r * (0.008_333_334 + r * 0.001_388_889)))));
+    let exponent = t.to_bits().wrapping_sub(SHIFT.to_bits()).wrapping_add(127) << 23;
+    f32::from_bits(exponent) * p
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn fast_exp_is_accurate_on_the_softmax_range() {
+        let mut worst = 0f64;
+        for i in 0..200_000 {
+            let x = -(i as f32) * 4.4e-4; // 0 … −88
+            let exact = (x as f64).exp();
+            let approx = exp_f32_nonpositive(x) as f64;
+            if exact > 1e-37 {
+                worst = worst.max(((approx - exact) / exact).abs());
+            }
+        }
+        assert!(worst < 3e-7, "worst relative error {worst}");
+        assert_eq!(exp_f32_nonpositive(0.0), 1.0);
+        assert!(exp_f32_nonpositive(-1000.0) < 1e-37);
+    }
+}

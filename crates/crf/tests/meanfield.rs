@@ -1,0 +1,161 @@
+//! Mean-field inference and its backward pass.
+
+use matfusion_crf::{infer, ClassMatrix, DenseCrf, DenseCrfConfig, Kernel, Normalization, PairwiseTerm};
+
+fn noise(seed: u64, n: usize) -> Vec<f64> {
+    let mut s = seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1;
+    (0..n)
+        .map(|_| {
+            s ^= s << 13;
+            s ^= s >> 7;
+            s ^= s << 17;
+            (s >> 11) as f64 / (1u64 << 53) as f64
+        })
+        .collect()
+}
+
+/// A 64 × 48 image, left half red-ish and right half blue-ish with a bump, and its true labels.
+fn two_regions() -> (Vec<u8>, Vec<usize>, usize, usize) {
+    let (w, h) = (64, 48);
+    let r = noise(5, w * h * 3);
+    let mut rgb = Vec::new();
+    let mut truth = Vec::new();
+    for y in 0..h {
+        for x in 0..w {
+            let right = x + (y / 8) % 3 > w / 2;
+            let base = if right { [40.0, 60.0, 200.0] } else { [200.0, 50.0, 40.0] };
+            let i = (y * w + x) * 3;
+            rgb.extend((0..3).map(|c| (base[c] + 30.0 * (r[i + c] - 0.5)) as u8));
+            truth.push(right as usize);
+        }
+    }
+    (rgb, truth, w, h)
+}
+
+#[test]
+fn inference_recovers_two_regions_from_noisy_unaries() {
+    let (rgb, truth, w, h) = two_regions();
+    let n = w * h;
+    // Unaries that are right only 70% of the time (p = 0.6 for the chosen label).
+    let flip = noise(7, n);
+    let mut unary = vec![0f32; 2 * n];
+    for i in 0..n {
+        let guess = if flip[i] < 0.7 { truth[i] } else { 1 - truth[i] };
+        for c in 0..2 {
+            let p: f32 = if c == guess { 0.6 } else { 0.4 };
+            unary[c * n + i] = -p.ln();
+        }
+    }
+    let unary_acc = (0..n).filter(|&i| (unary[n + i] < unary[i]) as usize == truth[i]).count() as f64 / n as f64;
+    for exclude_self in [false, true] {
+        let config = DenseCrfConfig { exclude_self, ..DenseCrfConfig::default() };
+        let crf = config.build(&rgb, w, h, 2, None).unwrap();
+        let (q, labels) = infer(&crf, &unary, 5).unwrap();
+        let acc = labels.iter().zip(&truth).filter(|(&l, &t)| l as usize == t).count() as f64 / n as f64;
+        eprintln!("exclude_self {exclude_self}: unary accuracy {unary_acc:.3} -> CRF {acc:.4}");
+        assert!(unary_acc < 0.75);
+        assert!(acc > 0.99, "exclude_self {exclude_self}: accuracy {acc}");
+        // Q is a distribution per pixel.
+        for i in 0..n {
+            assert!((q[i] + q[n + i] - 1.0).abs() < 1e-5);
+        }
+    }
+}
+
+/// A small CRF with two kernels, full (non-Potts) class matrices and exclusion of self messages.
+fn small_crf(l: usize) -> (DenseCrf, usize) {
+    let (w, h) = (9, 7);
+    let (rgb, _, _, _) = two_regions();
+    let rgb: Vec<u8> = rgb[..w * h * 3].to_vec();
+    let smooth = matfusion_crf::kernel::position_features(w, h, 2.0);
+    let appearance = matfusion_crf::kernel::bilateral_features(&rgb, w, h, 4.0, 20.0);
+    let r = noise(11, 3 * l * l);
+    let matrix = |k: usize, scale: f64| {
+        ClassMatrix::new(l, (0..l * l).map(|i| scale * (r[k * l * l + i] - 0.3)).collect()).unwrap()
+    };
+    let terms = vec![
+        PairwiseTerm {
+            kernel: Kernel::new(&smooth, 2, Normalization::Symmetric, true).unwrap(),
+            weight: matrix(0, 2.0),
+        },
+        PairwiseTerm {
+            kernel: Kernel::new(&appearance, 5, Normalization::DivideByOnes, false).unwrap(),
+            weight: matrix(1, 3.0),
+        },
+    ];
+    (DenseCrf::new(l, terms, matrix(2, 1.5)).unwrap(), w * h)
+}
+
+fn loss(crf: &DenseCrf, unary: &[f64], target: &[f64], iterations: usize) -> f64 {
+    let q = crf.forward(unary, iterations).unwrap().q.pop().unwrap();
+    q.iter().zip(target).map(|(a, b)| a * b).sum()
+}
+
+#[test]
+fn gradients_match_finite_differences() {
+    let l = 3;
+    let (crf, n) = small_crf(l);
+    let unary: Vec<f64> = noise(12, n * l).iter().map(|v| 2.0 * v).collect();
+    let target: Vec<f64> = noise(13, n * l).iter().map(|v| v - 0.5).collect();
+    let iterations = 5;
+    let trace = crf.forward(&unary, iterations).unwrap();
+    let grads = crf.backward(&trace, &target);
+    let h = 1e-6;
+    // Unaries.
+    for &k in &[0usize, 7, 31, 100, n * l - 1] {
+        let (mut up, mut down) = (unary.clone(), unary.clone());
+        up[k] += h;
+        down[k] -= h;
+        let numeric = (loss(&crf, &up, &target, iterations) - loss(&crf, &down, &target, iterations)) / (2.0 * h);
+        assert!(
+            (numeric - grads.unary[k]).abs() < 1e-6 * (1.0 + numeric.abs()),
+            "unary {k}: {numeric} vs {}",
+            grads.unary[k]
+        );
+    }
+    // Kernel weights and compatibility.
+    let perturbed = |term: Option<usize>, index: usize, delta: f64| -> f64 {
+        let mut terms = crf.terms().to_vec();
+        let mut compat = crf.compatibility().values().to_vec();
+        match term {
+            Some(t) => {
+                let mut v = terms[t].weight.values().to_vec();
+                v[index] += delta;
+                terms[t].weight = ClassMatrix::new(l, v).unwrap();
+            }
+            None => compat[index] += delta,
+        }
+        let c = DenseCrf::new(l, terms, ClassMatrix::new(l, compat).unwrap()).unwrap();
+        loss(&c, &unary, &target, iterations)
+    };
+    for term in [Some(0), Some(1), None] {
+        for index in [0usize, 1, 5, 8] {
+            let numeric = (perturbed(term, index, h) - perturbed(term, index, -h)) / (2.0 * h);
+            let analytic = match term {
+                Some(t) => grads.weights[t][index],
+                None => grads.compatibility[index],
+            };
+            assert!(
+                (numeric - analytic).abs() < 1e-6 * (1.0 + numeric.abs()),
+                "{term:?}[{index}]: {numeric} vs {analytic}"
+            );
+        }
+    }
+}
+
+#[test]
+fn bad_input_is_refused_with_a_reason() {
+    let (rgb, _, w, h) = two_regions();
+    let config = DenseCrfConfig::default();
+    assert!(config.build(&rgb, w, h, 0, None).unwrap_err().to_string().contains("zero labels"));
+    assert!(config.build(&rgb[..100], w, h, 2, None).unwrap_err().to_string().contains("image"));
+    let crf = config.build(&rgb, w, h, 2, None).unwrap();
+    let err = infer(&crf, &vec![0.5f32; 2 * w * h - 2], 5).unwrap_err().to_string();
+    assert!(err.contains("unary"), "{err}");
+    let mut unary = vec![0.5f32; 2 * w * h];
+    unary[77] = f32::NAN;
+    let err = infer(&crf, &unary, 5).unwrap_err().to_string();
+    assert!(err.contains("not finite") && err.contains("pixel"), "{err}");
+    let bad = DenseCrfConfig { srgb: 0.0, ..DenseCrfConfig::default() };
+    assert!(bad.build(&rgb, w, h, 2, None).is_err());
+}

@@ -1,0 +1,64 @@
+//! Agreement with Krähenbühl's implementation: `../shared/bench/densecrf_bench.py` runs pydensecrf on a real TUM
+//! frame (640 × 480, 23 labels, smooth random unaries, Gaussian sxy 3 compat 3, bilateral sxy 80 srgb 13 compat 10)
+//! and saves its inputs and outputs; we run the same CRF on the same inputs. Under CI the bench venv (with
+//! pydensecrf2) must exist; elsewhere the test is skipped when it does not.
+
+use std::path::PathBuf;
+use std::process::Command;
+
+use matfusion_crf::{infer, DenseCrfConfig};
+use matfusion_io::npy::{read_npy, NpyData};
+
+fn python() -> Option<PathBuf> {
+    let venv = std::env::var("BENCH_VENV")
+        .map(PathBuf::from)
+        .unwrap_or_else(|_| PathBuf::from(std::env::var("HOME").unwrap_or_default()).join(".cache/matfusion-bench"));
+    let python = venv.join("venv/bin/python");
+    let ok =
+        Command::new(&python).args(["-c", "import pydensecrf.densecrf"]).output().is_ok_and(|o| o.status.success());
+    if !ok {
+        assert!(
+            std::env::var("CI").map_or(true, |v| v != "true"),
+            "pydensecrf venv {} missing under CI",
+            python.display()
+        );
+        eprintln!("skipping: pydensecrf not installed in {}", python.display());
+        return None;
+    }
+    Some(python)
+}
+
+#[test]
+fn labels_and_marginals_agree_with_pydensecrf() {
+    let Some(python) = python() else { return };
+    let script = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../../shared/bench/densecrf_bench.py");
+    assert!(script.exists(), "{} missing", script.display());
+    let dir = tempfile::tempdir().unwrap();
+    let out = Command::new(python)
+        .arg(&script)
+        .args(["--repeats", "1", "--iters", "5", "10", "--out-dir"])
+        .arg(dir.path())
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "densecrf_bench.py failed: {}", String::from_utf8_lossy(&out.stderr));
+    let load = |name: &str| read_npy(&dir.path().join(name)).unwrap();
+    let image = load("image.npy");
+    let [h, w, 3] = image.shape[..] else { panic!("image shape {:?}", image.shape) };
+    let NpyData::U8(rgb) = image.data else { panic!("image is not uint8") };
+    let unary = load("unary.npy");
+    assert_eq!(unary.shape, vec![23, h, w]);
+    let crf = DenseCrfConfig::default().build(&rgb, w, h, 23, None).unwrap();
+    for iterations in [5usize, 10] {
+        let (q, labels) = infer(&crf, &unary.to_f32(), iterations).unwrap();
+        let reference_labels = load(&format!("labels_it{iterations}.npy")).to_i64().unwrap();
+        let reference_q = load(&format!("q_it{iterations}.npy")).to_f32();
+        let agree =
+            labels.iter().zip(&reference_labels).filter(|(&a, &b)| a as i64 == b).count() as f64 / labels.len() as f64;
+        let max_dq = q.iter().zip(&reference_q).map(|(a, b)| (a - b).abs()).fold(0f32, f32::max);
+        eprintln!("{iterations} iterations: labels agree on {:.5} of pixels, max |ΔQ| {max_dq:.2e}", agree);
+        assert!(agree >= 0.99, "{iterations} iterations: agreement {agree}");
+        // Same algorithm in f32 with a different summation order: differences stay at float rounding (measured
+        // 8.6e-6 at 5 iterations).
+        assert!(max_dq < 1e-4, "{iterations} iterations: max |ΔQ| {max_dq}");
+    }
+}
