@@ -86,7 +86,7 @@ impl Default for DenseCrfConfig {
 
 impl DenseCrfConfig {
     /// The Potts CRF of this configuration for an RGB image (`rgb`: width × height × 3), with the depth-aware
-    /// positions when `depth` is given.
+    /// positions when `depth` is given: kernel weights `compat_gauss I` and `compat_bilateral I`, μ = 1 − I.
     pub fn build(
         &self,
         rgb: &[u8],
@@ -95,15 +95,35 @@ impl DenseCrfConfig {
         classes: usize,
         depth: Option<&DepthPositions>,
     ) -> Result<DenseCrf, CrfError> {
+        if classes == 0 {
+            return Err(CrfError::Invalid("zero labels".into()));
+        }
+        let [smooth, appearance] = self.kernels(rgb, width, height, depth)?;
+        let terms = vec![
+            PairwiseTerm { kernel: smooth, weight: ClassMatrix::scaled_identity(classes, self.compat_gauss as f64) },
+            PairwiseTerm {
+                kernel: appearance,
+                weight: ClassMatrix::scaled_identity(classes, self.compat_bilateral as f64),
+            },
+        ];
+        DenseCrf::new(classes, terms, ClassMatrix::potts(classes, 1.0))
+    }
+
+    /// The smoothness and appearance kernels of the seed's eq. 3 for an image (positions in pixels, or 3D points
+    /// when `depth` is given), without weights: CRF-RNN learns those.
+    pub fn kernels(
+        &self,
+        rgb: &[u8],
+        width: usize,
+        height: usize,
+        depth: Option<&DepthPositions>,
+    ) -> Result<[Kernel; 2], CrfError> {
         let n = width * height;
         if n == 0 || rgb.len() != n * 3 {
             return Err(CrfError::Invalid(format!("image has {} values, expected {width}×{height}×3", rgb.len())));
         }
-        if classes == 0 {
-            return Err(CrfError::Invalid("zero labels".into()));
-        }
-        let positive = [self.sxy_gauss, self.sxy_bilateral, self.srgb];
-        if positive.iter().any(|&s| !(s.is_finite() && s > 0.0)) {
+        let sigmas = [self.sxy_gauss, self.sxy_bilateral, self.srgb, self.xyz_gauss, self.xyz_bilateral];
+        if sigmas.iter().any(|&s| !(s.is_finite() && s > 0.0)) {
             return Err(CrfError::Invalid("kernel standard deviations must be positive".into()));
         }
         let (smooth, appearance, smooth_dim, appearance_dim) = match depth {
@@ -126,17 +146,10 @@ impl DenseCrfConfig {
                 )
             }
         };
-        let terms = vec![
-            PairwiseTerm {
-                kernel: Kernel::new(&smooth, smooth_dim, self.normalization, self.exclude_self)?,
-                weight: ClassMatrix::scaled_identity(classes, self.compat_gauss as f64),
-            },
-            PairwiseTerm {
-                kernel: Kernel::new(&appearance, appearance_dim, self.normalization, self.exclude_self)?,
-                weight: ClassMatrix::scaled_identity(classes, self.compat_bilateral as f64),
-            },
-        ];
-        DenseCrf::new(classes, terms, ClassMatrix::potts(classes, 1.0))
+        Ok([
+            Kernel::new(&smooth, smooth_dim, self.normalization, self.exclude_self)?,
+            Kernel::new(&appearance, appearance_dim, self.normalization, self.exclude_self)?,
+        ])
     }
 }
 
