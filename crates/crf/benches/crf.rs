@@ -112,6 +112,11 @@ fn main() {
         println!("{tag}_it5_ms: {it5:.1}");
         println!("{tag}_it10_ms: {it10:.1}");
         println!("{tag}_total_it5_ms: {:.1}", setup + it5);
+        let exclude = DenseCrfConfig { exclude_self: true, ..DenseCrfConfig::default() };
+        println!(
+            "{tag}_setup_exclude_self_ms: {:.1}",
+            median_ms(|| drop(exclude.build(&rgb, w, h, labels, None).unwrap()), reps)
+        );
         // Components.
         let features = bilateral_features(&rgb, w, h, 80.0, 13.0);
         let bilateral = Kernel::new(&features, 5, Normalization::Symmetric, false).unwrap();

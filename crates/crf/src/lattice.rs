@@ -77,8 +77,91 @@ pub struct Lattice {
     vertex: Vec<u32>,
     /// Barycentric weight of that vertex.
     weight: Vec<f32>,
+    /// For pixel i and k: the axis of the blur step from its simplex vertex k to vertex k + 1.
+    step_axis: Vec<u8>,
     /// Blur neighbours: for axis j and point p, `[n1, n2]` at `j * m + p` (NONE where the lattice has no point).
     neighbours: Vec<[u32; 2]>,
+}
+
+/// The body of [`Lattice::filter_into`], stamped into a portable and an AVX2 function.
+macro_rules! filter_body {
+    ($lattice:ident, $input:ident, $channels:ident, $reverse:ident, $scaling:ident, $out:ident, $workspace:ident) => {{
+        let (this, input, channels, reverse, scaling, out, workspace) =
+            ($lattice, $input, $channels, $reverse, $scaling, $out, $workspace);
+
+        assert_eq!(input.len(), this.n * channels, "input must hold n × channels values"); // caller invariant
+        assert_eq!(out.len(), this.n * channels, "output must hold n × channels values"); // caller invariant
+        let (d, m, c, n) = (this.d, this.m, channels, this.n);
+        // Splat in pixel order (sequential reads of the large input), each thread into its own lattice buffer,
+        // then add the buffers up: no atomics, and the writes stay inside the small lattice.
+        let parts = rayon::current_num_threads().max(1);
+        let chunk = n.div_ceil(parts);
+        workspace.partial.resize_with(parts, Vec::new);
+        workspace.partial.par_iter_mut().enumerate().for_each(|(t, buffer)| {
+            buffer.clear();
+            buffer.resize(m * c, T::ZERO);
+            for i in t * chunk..((t + 1) * chunk).min(n) {
+                let x = &input[i * c..i * c + c];
+                let s = scaling.input.map_or(1.0, |f| f[i]);
+                for r in 0..=d {
+                    let e = i * (d + 1) + r;
+                    let p = this.vertex[e] as usize;
+                    axpy(&mut buffer[p * c..p * c + c], T::from_f32(this.weight[e] * s), x);
+                }
+            }
+        });
+        workspace.a.resize(m * c, T::ZERO);
+        workspace.b.resize(m * c, T::ZERO);
+        let (mut values, mut next) = (std::mem::take(&mut workspace.a), std::mem::take(&mut workspace.b));
+        {
+            let partial = &workspace.partial;
+            values.par_chunks_mut(4096).enumerate().for_each(|(k, v)| {
+                let (offset, len) = (k * 4096, v.len());
+                v.copy_from_slice(&partial[0][offset..offset + len]);
+                for other in &partial[1..] {
+                    for (a, &b) in v.iter_mut().zip(&other[offset..offset + len]) {
+                        *a += b;
+                    }
+                }
+            });
+        }
+        let half = T::from_f64(0.5);
+        for step in 0..=d {
+            let j = if reverse { d - step } else { step };
+            let neighbours = &this.neighbours[j * m..(j + 1) * m];
+            let old = &values;
+            next.par_chunks_mut(c).with_min_len(512).zip(neighbours.par_iter()).enumerate().for_each(
+                |(p, (acc, pair))| {
+                    acc.copy_from_slice(&old[p * c..p * c + c]);
+                    for &q in pair {
+                        if q != NONE {
+                            axpy(acc, half, &old[q as usize * c..q as usize * c + c]);
+                        }
+                    }
+                },
+            );
+            std::mem::swap(&mut values, &mut next);
+        }
+        let alpha = T::from_f64(1.0 / (1.0 + 2f64.powi(-(d as i32))));
+        out.par_chunks_mut(c).with_min_len(512).enumerate().for_each(|(i, o)| {
+            o.fill(T::ZERO);
+            for r in 0..=d {
+                let e = i * (d + 1) + r;
+                let p = this.vertex[e] as usize;
+                axpy(o, T::from_f32(this.weight[e]) * alpha, &values[p * c..p * c + c]);
+            }
+            let s_in = scaling.input.map_or(1.0, |f| f[i]);
+            if let Some(w) = scaling.subtract_self {
+                axpy(o, -T::from_f32(w[i] * s_in), &input[i * c..i * c + c]);
+            }
+            if let Some(s_out) = scaling.output {
+                let s = T::from_f32(s_out[i]);
+                o.iter_mut().for_each(|v| *v = *v * s);
+            }
+        });
+        workspace.a = values;
+        workspace.b = next;
+    }};
 }
 
 impl Lattice {
@@ -111,15 +194,18 @@ impl Lattice {
         // Enclosing simplex of every point, in parallel, straight into flat arrays.
         let mut keys = vec![Key::<W>([0; W]); n * v];
         let mut weight = vec![0f32; n * v];
+        let mut step_axis = vec![0u8; n * v];
         keys.par_chunks_mut(v)
             .zip(weight.par_chunks_mut(v))
+            .zip(step_axis.par_chunks_mut(v))
             .zip(features.par_chunks(d))
             .with_min_len(1024)
-            .try_for_each(|((k, w), f)| {
-                let (coords, bary) = simplex(f, d)?;
+            .try_for_each(|(((k, w), a), f)| {
+                let (coords, bary, steps) = simplex(f, d)?;
                 for r in 0..v {
                     k[r] = Key::from_coords(&coords[r][..d]);
                     w[r] = bary[r];
+                    a[r] = steps[r];
                 }
                 Ok::<(), CrfError>(())
             })?;
@@ -156,7 +242,7 @@ impl Lattice {
                 *out = [find(&n1), find(&n2)];
             });
         });
-        Ok(Lattice { d, n, m, vertex, weight, neighbours })
+        Ok(Lattice { d, n, m, vertex, weight, step_axis, neighbours })
     }
 
     /// Number of points filtered.
@@ -180,92 +266,77 @@ impl Lattice {
     }
 
     /// The filter's weight of each point on itself, `K_ii` (the diagonal of the filter as a matrix), exactly.
-    /// With `K = α Sᵀ B_d ⋯ B_0 S` and each axis blur `B_j` symmetric, the weight between two vertices u, v of a
-    /// point's simplex is `⟨B_h ⋯ B_0 e_u, B_{h+1} ⋯ B_d e_v⟩` for a middle axis h: two small sparse expansions along
-    /// the stored neighbours, computed once per distinct simplex. Then `K_ii = α bᵀ B_simplex b` with b the point's
-    /// barycentric weights. Used to take a pixel's message to itself out of the mean-field update.
+    ///
+    /// With `K = α Sᵀ B_d ⋯ B_0 S`, a unit value at lattice point u reaches v only along paths that move at most one
+    /// step per axis blur, in axis order, with weight 1/2 per step. Between two vertices r < s of a point's simplex
+    /// the displacement is one `n2` step along each of the axes `a_r … a_{s−1}` (the simplex's own edge directions),
+    /// and since the d + 1 axis steps sum to zero, the only other path is one `n1` step along each of the other axes;
+    /// a vertex reaches itself by staying, or by a full cycle of `n2` or of `n1` steps. Each path counts when every
+    /// lattice point on it exists, which the stored neighbour table answers. Then `K_ii = α Σ_{r,s} b_r b_s
+    /// B_{v_r v_s}`. (Exact, also at the sparse fringe of the feature set; used to take a pixel's message to itself
+    /// out of the mean-field update.)
     pub fn self_weights(&self) -> Vec<f32> {
-        let d = self.d;
-        let h = d / 2;
+        let (d, m) = (self.d, self.m);
         let alpha = 1.0 / (1.0 + 2f64.powi(-(d as i32)));
-        // Sparse expansion of a unit vector at `p` through the blur axes `axes`, as (point, weight) sorted by point.
-        let expand = |p: u32, axes: &mut dyn Iterator<Item = usize>| -> Vec<(u32, f64)> {
-            let mut v = vec![(p, 1.0f64)];
-            for j in axes {
-                let mut next = Vec::with_capacity(v.len() * 3);
-                for &(q, w) in &v {
-                    next.push((q, w));
-                    for &r in &self.neighbours[j * self.m + q as usize] {
-                        if r != NONE {
-                            next.push((r, 0.5 * w));
-                        }
-                    }
+        // Weight of the path from `from` that moves by `moves[j]` (0 stay, 1 = n2, −1 = n1) along each axis j.
+        let walk = |from: u32, moves: &[i8]| -> f64 {
+            let (mut p, mut w) = (from, 1.0);
+            for (j, &mv) in moves.iter().enumerate() {
+                if mv == 0 {
+                    continue;
                 }
-                next.sort_unstable_by_key(|e| e.0);
-                next.dedup_by(|a, b| {
-                    if a.0 == b.0 {
-                        b.1 += a.1;
-                        true
-                    } else {
-                        false
-                    }
-                });
-                v = next;
-            }
-            v
-        };
-        let sparse_dot = |a: &[(u32, f64)], b: &[(u32, f64)]| {
-            let (mut i, mut j, mut sum) = (0, 0, 0.0);
-            while i < a.len() && j < b.len() {
-                match a[i].0.cmp(&b[j].0) {
-                    std::cmp::Ordering::Less => i += 1,
-                    std::cmp::Ordering::Greater => j += 1,
-                    std::cmp::Ordering::Equal => {
-                        sum += a[i].1 * b[j].1;
-                        i += 1;
-                        j += 1;
-                    }
+                let pair = self.neighbours[j * m + p as usize];
+                p = if mv > 0 { pair[1] } else { pair[0] };
+                if p == NONE {
+                    return 0.0;
                 }
+                w *= 0.5;
             }
-            sum
+            w
         };
-        // The block B_simplex of a point, by its vertex list.
-        let block = |vertices: &[u32]| -> Vec<f64> {
-            let low: Vec<Vec<(u32, f64)>> = vertices.iter().map(|&v| expand(v, &mut (0..=h))).collect();
-            let high: Vec<Vec<(u32, f64)>> = vertices.iter().map(|&v| expand(v, &mut (h + 1..=d).rev())).collect();
-            let mut b = vec![0.0; (d + 1) * (d + 1)];
-            for r in 0..=d {
-                for s in 0..=d {
-                    b[r * (d + 1) + s] = sparse_dot(&low[r], &high[s]);
-                }
-            }
-            b
-        };
-        // Distinct simplices, in order of first appearance (pixels in smooth regions share them).
-        let mut simplices: HashMap<&[u32], usize> = HashMap::new();
-        let mut first: Vec<usize> = Vec::new();
-        let which: Vec<usize> = self
-            .vertex
-            .chunks(d + 1)
-            .enumerate()
-            .map(|(i, v)| {
-                *simplices.entry(v).or_insert_with(|| {
-                    first.push(i);
-                    first.len() - 1
-                })
-            })
-            .collect();
-        let blocks: Vec<Vec<f64>> =
-            first.par_iter().map(|&i| block(&self.vertex[i * (d + 1)..(i + 1) * (d + 1)])).collect();
         (0..self.n)
             .into_par_iter()
+            .with_min_len(256)
             .map(|i| {
+                let vertices = &self.vertex[i * (d + 1)..(i + 1) * (d + 1)];
                 let b = &self.weight[i * (d + 1)..(i + 1) * (d + 1)];
-                let m = &blocks[which[i]];
-                let mut sum = 0.0;
+                let axes = &self.step_axis[i * (d + 1)..(i + 1) * (d + 1)];
+                let mut moves = [0i8; MAX_DIM + 1];
+                let moves = &mut moves[..=d];
+                let mut sum = 0.0f64;
                 for r in 0..=d {
-                    for s in 0..=d {
-                        sum += b[r] as f64 * m[r * (d + 1) + s] * b[s] as f64;
+                    // r to itself: stay, or a full cycle either way.
+                    moves.fill(1);
+                    let cycles = walk(vertices[r], moves) + {
+                        moves.fill(-1);
+                        walk(vertices[r], moves)
+                    };
+                    sum += (b[r] as f64).powi(2) * (1.0 + cycles);
+                    for s in r + 1..=d {
+                        // From r to s and from s to r, each by the edge path or the complementary path.
+                        let mut both = 0.0;
+                        for forward in [true, false] {
+                            for edges in [true, false] {
+                                moves.fill(if edges {
+                                    0
+                                } else if forward {
+                                    -1
+                                } else {
+                                    1
+                                });
+                                if edges {
+                                    for &axis in &axes[r..s] {
+                                        moves[axis as usize] = if forward { 1 } else { -1 };
+                                    }
+                                } else {
+                                    for &axis in &axes[r..s] {
+                                        moves[axis as usize] = 0;
+                                    }
+                                }
+                                both += walk(if forward { vertices[r] } else { vertices[s] }, moves);
+                            }
+                        }
+                        sum += b[r] as f64 * b[s] as f64 * both;
                     }
                 }
                 (alpha * sum) as f32
@@ -294,78 +365,41 @@ impl Lattice {
         out: &mut [T],
         workspace: &mut Workspace<T>,
     ) {
-        assert_eq!(input.len(), self.n * channels, "input must hold n × channels values"); // caller invariant
-        assert_eq!(out.len(), self.n * channels, "output must hold n × channels values"); // caller invariant
-        let (d, m, c, n) = (self.d, self.m, channels, self.n);
-        // Splat in pixel order (sequential reads of the large input), each thread into its own lattice buffer,
-        // then add the buffers up: no atomics, and the writes stay inside the small lattice.
-        let parts = rayon::current_num_threads().max(1);
-        let chunk = n.div_ceil(parts);
-        workspace.partial.resize_with(parts, Vec::new);
-        workspace.partial.par_iter_mut().enumerate().for_each(|(t, buffer)| {
-            buffer.clear();
-            buffer.resize(m * c, T::ZERO);
-            for i in t * chunk..((t + 1) * chunk).min(n) {
-                let x = &input[i * c..i * c + c];
-                let s = scaling.input.map_or(1.0, |f| f[i]);
-                for r in 0..=d {
-                    let e = i * (d + 1) + r;
-                    let p = self.vertex[e] as usize;
-                    axpy(&mut buffer[p * c..p * c + c], T::from_f32(self.weight[e] * s), x);
-                }
-            }
-        });
-        workspace.a.resize(m * c, T::ZERO);
-        workspace.b.resize(m * c, T::ZERO);
-        let (mut values, mut next) = (std::mem::take(&mut workspace.a), std::mem::take(&mut workspace.b));
-        {
-            let partial = &workspace.partial;
-            values.par_chunks_mut(4096).enumerate().for_each(|(k, v)| {
-                let (offset, len) = (k * 4096, v.len());
-                v.copy_from_slice(&partial[0][offset..offset + len]);
-                for other in &partial[1..] {
-                    for (a, &b) in v.iter_mut().zip(&other[offset..offset + len]) {
-                        *a += b;
-                    }
-                }
-            });
+        #[cfg(target_arch = "x86_64")]
+        if std::is_x86_feature_detected!("avx2") {
+            // SAFETY: `filter_avx2` only needs AVX2, which the CPU has (checked just above).
+            unsafe { self.filter_avx2(input, channels, reverse, scaling, out, workspace) };
+            return;
         }
-        let half = T::from_f64(0.5);
-        for step in 0..=d {
-            let j = if reverse { d - step } else { step };
-            let neighbours = &self.neighbours[j * m..(j + 1) * m];
-            let old = &values;
-            next.par_chunks_mut(c).with_min_len(512).zip(neighbours.par_iter()).enumerate().for_each(
-                |(p, (acc, pair))| {
-                    acc.copy_from_slice(&old[p * c..p * c + c]);
-                    for &q in pair {
-                        if q != NONE {
-                            axpy(acc, half, &old[q as usize * c..q as usize * c + c]);
-                        }
-                    }
-                },
-            );
-            std::mem::swap(&mut values, &mut next);
-        }
-        let alpha = T::from_f64(1.0 / (1.0 + 2f64.powi(-(d as i32))));
-        out.par_chunks_mut(c).with_min_len(512).enumerate().for_each(|(i, o)| {
-            o.fill(T::ZERO);
-            for r in 0..=d {
-                let e = i * (d + 1) + r;
-                let p = self.vertex[e] as usize;
-                axpy(o, T::from_f32(self.weight[e]) * alpha, &values[p * c..p * c + c]);
-            }
-            let s_in = scaling.input.map_or(1.0, |f| f[i]);
-            if let Some(w) = scaling.subtract_self {
-                axpy(o, -T::from_f32(w[i] * s_in), &input[i * c..i * c + c]);
-            }
-            if let Some(s_out) = scaling.output {
-                let s = T::from_f32(s_out[i]);
-                o.iter_mut().for_each(|v| *v = *v * s);
-            }
-        });
-        workspace.a = values;
-        workspace.b = next;
+        self.filter_portable(input, channels, reverse, scaling, out, workspace);
+    }
+
+    fn filter_portable<T: Real>(
+        &self,
+        input: &[T],
+        channels: usize,
+        reverse: bool,
+        scaling: &Scaling,
+        out: &mut [T],
+        workspace: &mut Workspace<T>,
+    ) {
+        filter_body!(self, input, channels, reverse, scaling, out, workspace);
+    }
+
+    /// The same code compiled for AVX2 (8 f32 lanes instead of SSE2's 4): the closures inside inherit the target
+    /// feature only when written in this function, hence the macro.
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2")]
+    unsafe fn filter_avx2<T: Real>(
+        &self,
+        input: &[T],
+        channels: usize,
+        reverse: bool,
+        scaling: &Scaling,
+        out: &mut [T],
+        workspace: &mut Workspace<T>,
+    ) {
+        filter_body!(self, input, channels, reverse, scaling, out, workspace);
     }
 }
 
@@ -398,7 +432,12 @@ fn axpy<T: Real>(out: &mut [T], w: T, x: &[T]) {
 
 /// The d + 1 lattice points of the simplex enclosing feature `f`, and their barycentric weights.
 #[allow(clippy::needless_range_loop)] // the index arithmetic follows the paper's notation
-fn simplex(f: &[f32], d: usize) -> Result<([[i16; MAX_DIM]; MAX_DIM + 1], [f32; MAX_DIM + 1]), CrfError> {
+/// Also returns, for k = 0..=d, the axis along which vertex k + 1 is one `n2` blur step from vertex k.
+#[allow(clippy::type_complexity)]
+fn simplex(
+    f: &[f32],
+    d: usize,
+) -> Result<([[i16; MAX_DIM]; MAX_DIM + 1], [f32; MAX_DIM + 1], [u8; MAX_DIM + 1]), CrfError> {
     // Elevate onto the hyperplane of zero coordinate sum (Adams et al. p. 5), with the scaling that makes the
     // lattice's blur a unit-variance Gaussian.
     let mut elevated = [0f32; MAX_DIM + 1];
@@ -470,5 +509,10 @@ fn simplex(f: &[f32], d: usize) -> Result<([[i16; MAX_DIM]; MAX_DIM + 1], [f32; 
         }
         weights[remainder] = bary[remainder];
     }
-    Ok((keys, weights))
+    // Vertex k + 1 − vertex k is +1 on every coordinate but −d on the one of rank d − k: an n2 step along it.
+    let mut steps = [0u8; MAX_DIM + 1];
+    for (i, &r) in rank.iter().enumerate().take(d + 1) {
+        steps[d - r as usize] = i as u8;
+    }
+    Ok((keys, weights, steps))
 }

@@ -333,7 +333,7 @@ impl DenseCrf {
                 .with_min_len(256)
                 .enumerate()
                 .fold(
-                    || (vec![0.0f64; l * l], vec![T::ZERO; 3 * l]),
+                    || (vec![T::ZERO; l * l], vec![T::ZERO; 3 * l]),
                     |(mut acc, mut scratch), (i, dp_i)| {
                         let (dc, rest) = scratch.split_at_mut(l);
                         let (p, tmp) = rest.split_at_mut(l);
@@ -346,7 +346,7 @@ impl DenseCrf {
                         (acc, scratch)
                     },
                 )
-                .map(|(acc, _)| acc)
+                .map(|(acc, _)| widen(&acc))
                 .reduce(|| vec![0.0f64; l * l], add_matrices);
             add_into(&mut grad_compat, &compat_grad);
             // dW_k = Σ_i dp_i m_k,iᵀ; dM_k = W_kᵀ dP; dQ^{t−1} = Σ_k K̃_kᵀ dM_k.
@@ -357,7 +357,7 @@ impl DenseCrf {
                     .with_min_len(256)
                     .enumerate()
                     .fold(
-                        || vec![0.0f64; l * l],
+                        || vec![T::ZERO; l * l],
                         |mut acc, (i, dm_i)| {
                             let dp_i = &dp[i * l..(i + 1) * l];
                             outer_add(&mut acc, dp_i, &m[i * l..(i + 1) * l]);
@@ -365,6 +365,7 @@ impl DenseCrf {
                             acc
                         },
                     )
+                    .map(|acc| widen(&acc))
                     .reduce(|| vec![0.0f64; l * l], add_matrices);
                 add_into(&mut grad_weights[k], &weight_grad);
                 term.kernel.apply_into(&dm, l, true, &mut back, &mut workspace);
@@ -427,16 +428,18 @@ fn softmax_backward<T: Real>(q: &[T], g: &[T], classes: usize) -> Vec<T> {
     out
 }
 
-/// `a += x yᵀ` (row-major L×L, accumulated in f64).
-fn outer_add<T: Real>(a: &mut [f64], x: &[T], y: &[T]) {
+/// `a += x yᵀ` (row-major L×L) in the element type: rayon folds it over a few hundred pixels per task before the
+/// partial sums are added in f64 ([`widen`]), which keeps f32 accumulation errors small while the inner loop runs at
+/// full SIMD width (f64 accumulation per pixel made the backward pass twice as slow).
+fn outer_add<T: Real>(a: &mut [T], x: &[T], y: &[T]) {
     let l = x.len();
-    for (i, &xi) in x.iter().enumerate() {
-        let xi = xi.to_f64();
-        if xi == 0.0 {
-            continue;
-        }
-        for (j, &yj) in y.iter().enumerate() {
-            a[i * l + j] += xi * yj.to_f64();
+    for (row, &xi) in a.chunks_exact_mut(l).zip(x) {
+        for (v, &yj) in row.iter_mut().zip(y) {
+            *v += xi * yj;
         }
     }
+}
+
+fn widen<T: Real>(v: &[T]) -> Vec<f64> {
+    v.iter().map(|x| x.to_f64()).collect()
 }
