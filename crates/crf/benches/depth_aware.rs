@@ -85,7 +85,11 @@ fn main() {
                 })
                 .collect();
             let mut results = vec![("unary".to_string(), accuracy(&unary_labels))];
-            let variants: [(&str, DenseCrfConfig, bool); 4] = [
+            // The pixel sigmas of the 2D kernels expressed in metres at 2 m, this camera's typical depth.
+            let at_2m = |px: f32| px * 2.0 / camera.fx as f32;
+            let matched =
+                DenseCrfConfig { xyz_bilateral: at_2m(80.0), xyz_gauss: at_2m(3.0), ..DenseCrfConfig::default() };
+            let variants: [(&str, DenseCrfConfig, bool); 5] = [
                 ("crf_2d", DenseCrfConfig::default(), false),
                 ("crf_2d_exclude_self", DenseCrfConfig { exclude_self: true, ..DenseCrfConfig::default() }, false),
                 ("crf_depth_aware", DenseCrfConfig::default(), true),
@@ -94,6 +98,7 @@ fn main() {
                     DenseCrfConfig { exclude_self: true, ..DenseCrfConfig::default() },
                     true,
                 ),
+                ("crf_depth_aware_sigmas_matched_at_2m", matched, true),
             ];
             for (name, crf_config, use_depth) in variants {
                 let crf = crf_config
