@@ -10,15 +10,7 @@ use matfusion_crf::kernel::{bilateral_features, position_features};
 use matfusion_crf::{infer, DenseCrfConfig, DepthPositions, Kernel, Normalization};
 
 fn noise(seed: u64, n: usize) -> Vec<f32> {
-    let mut s = seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1;
-    (0..n)
-        .map(|_| {
-            s ^= s << 13;
-            s ^= s >> 7;
-            s ^= s << 17;
-            (s >> 40) as f32 / (1u64 << 24) as f32
-        })
-        .collect()
+    matfusion_crf::testing::uniform_f32(seed, n)
 }
 
 /// A real TUM frame resized by nearest neighbour to `w × h`, as RGB bytes.

@@ -2,17 +2,8 @@
 
 use matfusion_crf::{Kernel, Lattice, Normalization};
 
-/// A deterministic pseudo-random sequence in [0, 1).
 fn noise(seed: u64, n: usize) -> Vec<f64> {
-    let mut s = seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1;
-    (0..n)
-        .map(|_| {
-            s ^= s << 13;
-            s ^= s >> 7;
-            s ^= s << 17;
-            (s >> 11) as f64 / (1u64 << 53) as f64
-        })
-        .collect()
+    matfusion_crf::testing::uniform(seed, n)
 }
 
 /// 5-D bilateral features of a small image with a few colour regions, in units of the kernel's sigmas.

@@ -3,15 +3,7 @@
 use matfusion_crf::{infer, ClassMatrix, DenseCrf, DenseCrfConfig, Kernel, Normalization, PairwiseTerm};
 
 fn noise(seed: u64, n: usize) -> Vec<f64> {
-    let mut s = seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1;
-    (0..n)
-        .map(|_| {
-            s ^= s << 13;
-            s ^= s >> 7;
-            s ^= s << 17;
-            (s >> 11) as f64 / (1u64 << 53) as f64
-        })
-        .collect()
+    matfusion_crf::testing::uniform(seed, n)
 }
 
 /// A 64 × 48 image, left half red-ish and right half blue-ish with a bump, and its true labels.

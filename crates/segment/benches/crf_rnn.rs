@@ -7,15 +7,7 @@ use burn::tensor::{Device, Tensor, TensorData};
 use matfusion_segment::{CrfRnn, CrfRnnConfig};
 
 fn noise(seed: u64, n: usize) -> Vec<f32> {
-    let mut s = seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1;
-    (0..n)
-        .map(|_| {
-            s ^= s << 13;
-            s ^= s >> 7;
-            s ^= s << 17;
-            (s >> 40) as f32 / (1u64 << 24) as f32
-        })
-        .collect()
+    matfusion_crf::testing::uniform_f32(seed, n)
 }
 
 fn main() {

@@ -6,15 +6,7 @@ use matfusion_crf::{infer, planar_to_interleaved, DenseCrfConfig};
 use matfusion_segment::{crf_rnn, CrfRnn, CrfRnnConfig};
 
 fn noise(seed: u64, n: usize) -> Vec<f64> {
-    let mut s = seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1;
-    (0..n)
-        .map(|_| {
-            s ^= s << 13;
-            s ^= s >> 7;
-            s ^= s << 17;
-            (s >> 11) as f64 / (1u64 << 53) as f64
-        })
-        .collect()
+    matfusion_crf::testing::uniform(seed, n)
 }
 
 fn tensor<const D: usize>(values: &[f64], shape: [usize; D], device: &Device) -> Tensor<D> {
