@@ -12,6 +12,7 @@ pub mod meanfield;
 pub mod real;
 pub mod testing;
 
+use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 pub use kernel::{Kernel, Normalization};
@@ -154,27 +155,48 @@ impl DenseCrfConfig {
     }
 }
 
-/// Planar `[class][pixel]` to pixel-major `[pixel][class]`.
-pub fn planar_to_interleaved<T: Copy + Default>(planar: &[T], classes: usize) -> Vec<T> {
-    let n = planar.len() / classes.max(1);
+/// Pixels per block of the layout transposes: a block of all classes stays in L1/L2 cache.
+const TRANSPOSE_BLOCK: usize = 512;
+
+/// Planar `[class][pixel]` to pixel-major `[pixel][class]`, in cache-sized pixel blocks, in parallel (the naive
+/// strided loop took as long as a mean-field iteration at 640×480).
+pub fn planar_to_interleaved<T: Copy + Default + Send + Sync>(planar: &[T], classes: usize) -> Vec<T> {
+    let l = classes.max(1);
+    let n = planar.len() / l;
     let mut out = vec![T::default(); planar.len()];
-    for c in 0..classes {
-        for i in 0..n {
-            out[i * classes + c] = planar[c * n + i];
+    out.par_chunks_mut(TRANSPOSE_BLOCK * l).enumerate().for_each(|(b, block)| {
+        let first = b * TRANSPOSE_BLOCK;
+        let count = block.len() / l;
+        for c in 0..l {
+            let plane = &planar[c * n + first..c * n + first + count];
+            for (k, &v) in plane.iter().enumerate() {
+                block[k * l + c] = v;
+            }
         }
-    }
+    });
     out
 }
 
-/// Pixel-major `[pixel][class]` to planar `[class][pixel]`.
-pub fn interleaved_to_planar<T: Copy + Default>(interleaved: &[T], classes: usize) -> Vec<T> {
-    let n = interleaved.len() / classes.max(1);
+/// Pixel-major `[pixel][class]` to planar `[class][pixel]`, in cache-sized pixel blocks, in parallel.
+pub fn interleaved_to_planar<T: Copy + Default + Send + Sync>(interleaved: &[T], classes: usize) -> Vec<T> {
+    let l = classes.max(1);
+    let n = interleaved.len() / l;
     let mut out = vec![T::default(); interleaved.len()];
-    for i in 0..n {
-        for c in 0..classes {
-            out[c * n + i] = interleaved[i * classes + c];
+    // Split every plane into the same pixel blocks, then hand each thread one block of every plane.
+    let mut blocks: Vec<Vec<&mut [T]>> = (0..n.div_ceil(TRANSPOSE_BLOCK)).map(|_| Vec::with_capacity(l)).collect();
+    for plane in out.chunks_mut(n.max(1)) {
+        for (b, piece) in plane.chunks_mut(TRANSPOSE_BLOCK).enumerate() {
+            blocks[b].push(piece);
         }
     }
+    blocks.into_par_iter().enumerate().for_each(|(b, mut planes)| {
+        let first = b * TRANSPOSE_BLOCK;
+        for (c, piece) in planes.iter_mut().enumerate() {
+            for (k, v) in piece.iter_mut().enumerate() {
+                *v = interleaved[(first + k) * l + c];
+            }
+        }
+    });
     out
 }
 
@@ -184,7 +206,7 @@ pub fn infer(crf: &DenseCrf, unary_planar: &[f32], iterations: usize) -> Result<
     let unary = planar_to_interleaved(unary_planar, l);
     let q = crf.marginals(&unary, iterations)?;
     let labels = q
-        .chunks(l)
+        .par_chunks(l)
         .map(|row| {
             row.iter().enumerate().fold((0usize, f32::NEG_INFINITY), |b, (i, &v)| if v > b.1 { (i, v) } else { b }).0
                 as i32

@@ -142,11 +142,6 @@ pub struct CrfGradients<T> {
     pub compatibility: Vec<f64>,
 }
 
-/// Softmax of each pixel's L values, in place.
-fn softmax_rows<T: Real>(z: &mut [T], classes: usize) {
-    z.par_chunks_mut(classes).with_min_len(512).for_each(softmax_row);
-}
-
 /// Softmax of one pixel's values, in place, with the maximum subtracted for stability.
 #[inline]
 fn softmax_row<T: Real>(row: &mut [T]) {
@@ -410,8 +405,13 @@ impl<T: Real> IterationState<T> {
 
 /// `Q⁰ = softmax(−U)`.
 fn initial_marginals<T: Real>(unary: &[T], classes: usize) -> Vec<T> {
-    let mut q: Vec<T> = unary.iter().map(|&u| -u).collect();
-    softmax_rows(&mut q, classes);
+    let mut q = vec![T::ZERO; unary.len()];
+    q.par_chunks_mut(classes).with_min_len(512).zip(unary.par_chunks(classes)).for_each(|(row, u)| {
+        for (a, &b) in row.iter_mut().zip(u) {
+            *a = -b;
+        }
+        softmax_row(row);
+    });
     q
 }
 
