@@ -294,49 +294,79 @@ impl Lattice {
             }
             w
         };
+        // Path weights of one simplex: for each vertex its self weight, for each pair r < s the weight both ways.
+        // They depend on the simplex only (its vertices fix its edge axes), and neighbouring pixels mostly share
+        // simplices, so they are computed once per distinct simplex.
+        let block = |i: usize| -> Vec<f64> {
+            let vertices = &self.vertex[i * (d + 1)..(i + 1) * (d + 1)];
+            let axes = &self.step_axis[i * (d + 1)..(i + 1) * (d + 1)];
+            let mut moves = [0i8; MAX_DIM + 1];
+            let moves = &mut moves[..=d];
+            let mut out = Vec::with_capacity((d + 1) * (d + 2) / 2);
+            for r in 0..=d {
+                // r to itself: stay, or a full cycle either way.
+                moves.fill(1);
+                let up = walk(vertices[r], moves);
+                moves.fill(-1);
+                out.push(1.0 + up + walk(vertices[r], moves));
+                for s in r + 1..=d {
+                    // From r to s and from s to r, each by the edge path or the complementary path.
+                    let mut both = 0.0;
+                    for forward in [true, false] {
+                        for edges in [true, false] {
+                            let rest = if edges {
+                                0
+                            } else if forward {
+                                -1
+                            } else {
+                                1
+                            };
+                            moves.fill(rest);
+                            let on_edges = if !edges {
+                                0
+                            } else if forward {
+                                1
+                            } else {
+                                -1
+                            };
+                            for &axis in &axes[r..s] {
+                                moves[axis as usize] = on_edges;
+                            }
+                            both += walk(if forward { vertices[r] } else { vertices[s] }, moves);
+                        }
+                    }
+                    out.push(both);
+                }
+            }
+            out
+        };
+        let mut simplices: HashMap<&[u32], u32, BuildHasherDefault<KeyHasher>> = HashMap::default();
+        let mut first: Vec<usize> = Vec::new();
+        let which: Vec<u32> = self
+            .vertex
+            .chunks(d + 1)
+            .enumerate()
+            .map(|(i, v)| {
+                *simplices.entry(v).or_insert_with(|| {
+                    first.push(i);
+                    (first.len() - 1) as u32
+                })
+            })
+            .collect();
+        let blocks: Vec<Vec<f64>> = first.par_iter().map(|&i| block(i)).collect();
         (0..self.n)
             .into_par_iter()
-            .with_min_len(256)
+            .with_min_len(1024)
             .map(|i| {
-                let vertices = &self.vertex[i * (d + 1)..(i + 1) * (d + 1)];
                 let b = &self.weight[i * (d + 1)..(i + 1) * (d + 1)];
-                let axes = &self.step_axis[i * (d + 1)..(i + 1) * (d + 1)];
-                let mut moves = [0i8; MAX_DIM + 1];
-                let moves = &mut moves[..=d];
+                let mut weights = blocks[which[i] as usize].iter();
                 let mut sum = 0.0f64;
                 for r in 0..=d {
-                    // r to itself: stay, or a full cycle either way.
-                    moves.fill(1);
-                    let cycles = walk(vertices[r], moves) + {
-                        moves.fill(-1);
-                        walk(vertices[r], moves)
-                    };
-                    sum += (b[r] as f64).powi(2) * (1.0 + cycles);
-                    for s in r + 1..=d {
-                        // From r to s and from s to r, each by the edge path or the complementary path.
-                        let mut both = 0.0;
-                        for forward in [true, false] {
-                            for edges in [true, false] {
-                                moves.fill(if edges {
-                                    0
-                                } else if forward {
-                                    -1
-                                } else {
-                                    1
-                                });
-                                if edges {
-                                    for &axis in &axes[r..s] {
-                                        moves[axis as usize] = if forward { 1 } else { -1 };
-                                    }
-                                } else {
-                                    for &axis in &axes[r..s] {
-                                        moves[axis as usize] = 0;
-                                    }
-                                }
-                                both += walk(if forward { vertices[r] } else { vertices[s] }, moves);
-                            }
-                        }
-                        sum += b[r] as f64 * b[s] as f64 * both;
+                    let (br, mut rest) = (b[r] as f64, weights.next().copied().unwrap_or(0.0));
+                    sum += br * br * rest;
+                    for &bs in &b[r + 1..] {
+                        rest = weights.next().copied().unwrap_or(0.0);
+                        sum += br * bs as f64 * rest;
                     }
                 }
                 (alpha * sum) as f32
