@@ -48,10 +48,19 @@ pub struct PatchSummary {
 /// Renders frames of the sequences in turn (frame 0 of each, then frame 1, …) until every class has its share of
 /// patches or the sequences end, and writes `out/images/<class>/<class>_NNNNNN.png`,
 /// `out/labels/{train1,validate1,test1}.txt` (85/5/10 split, MINC-2500's layout) and
-/// `out/frames/{rgb,labels}/S_NNNNNN.png` (sequence S). A patch is the largest of five nested squares around a
+/// `out/frames/{rgb,labels}/S_NNNNNN.png` (sequence S), all or nothing (`out` must not exist or be empty). A patch is the largest of five nested squares around a
 /// random pixel that is pure enough, resampled to the full side (small objects such as fruit would never fill a
 /// full-size patch), as MINC's patches are resampled from photographs of varying scale.
 pub fn write_patches(
+    sequences: &[Sequence],
+    config: &PatchConfig,
+    out: &Path,
+    progress: impl FnMut(usize),
+) -> Result<PatchSummary> {
+    crate::sequence::write_folder_atomically(out, |dir| write_patches_into(sequences, config, dir, progress))
+}
+
+fn write_patches_into(
     sequences: &[Sequence],
     config: &PatchConfig,
     out: &Path,

@@ -224,10 +224,16 @@ struct SceneFile<'a> {
 }
 
 /// Writes the sequence as a TUM RGB-D folder at `out`: `rgb/`, `depth/`, `labels/`, `rgb.txt`, `depth.txt`,
-/// `labels.txt`, `groundtruth.txt`, `camera.toml`, `scene.toml`. Everything is written into `<out>.partial` and
-/// renamed at the end, so a failure never leaves a half-written dataset; `out` must not exist or be empty.
+/// `labels.txt`, `groundtruth.txt`, `camera.toml`, `scene.toml`, through [`write_folder_atomically`], so a failure
+/// never leaves a half-written dataset; `out` must not exist or be empty.
 /// `progress` is called after each frame.
 pub fn write_tum_folder(sequence: &Sequence, out: &Path, mut progress: impl FnMut(usize)) -> Result<ClassHistogram> {
+    write_folder_atomically(out, |dir| write_into(sequence, dir, &mut progress))
+}
+
+/// Runs `write` on `<out>.partial` and renames it to `out` when it succeeds (removing it when it fails), so that
+/// `out` is either complete or absent. `out` must not exist or be empty.
+pub fn write_folder_atomically<R>(out: &Path, write: impl FnOnce(&Path) -> Result<R>) -> Result<R> {
     if out.exists() && std::fs::read_dir(out).map_err(|e| Error::io(out, e))?.next().is_some() {
         return Err(Error::format(out, "output folder exists and is not empty"));
     }
@@ -235,14 +241,14 @@ pub fn write_tum_folder(sequence: &Sequence, out: &Path, mut progress: impl FnMu
     if partial.exists() {
         std::fs::remove_dir_all(&partial).map_err(|e| Error::io(&partial, e))?;
     }
-    let result = write_into(sequence, &partial, &mut progress);
-    match result {
-        Ok(histogram) => {
+    std::fs::create_dir_all(&partial).map_err(|e| Error::io(&partial, e))?;
+    match write(&partial) {
+        Ok(result) => {
             if out.exists() {
                 std::fs::remove_dir(out).map_err(|e| Error::io(out, e))?;
             }
             std::fs::rename(&partial, out).map_err(|e| Error::io(out, e))?;
-            Ok(histogram)
+            Ok(result)
         }
         Err(e) => {
             let _ = std::fs::remove_dir_all(&partial);

@@ -22,7 +22,9 @@ fn patches_are_pure_balanced_and_listed_in_splits() {
             Sequence::new(&config, &library).unwrap()
         })
         .collect();
-    let dir = tempfile::tempdir().unwrap();
+    let parent = tempfile::tempdir().unwrap();
+    let dir = tempfile::TempDir::new_in(parent.path()).unwrap();
+    std::fs::remove_dir(dir.path()).unwrap();
     let patch_config = PatchConfig { patches: 92, ..PatchConfig::default() };
     let summary = write_patches(&sequences, &patch_config, dir.path(), |_| {}).unwrap();
     assert!(summary.patches > 30, "{summary:?}");
@@ -45,5 +47,11 @@ fn patches_are_pure_balanced_and_listed_in_splits() {
     let frames = std::fs::read_dir(dir.path().join("frames/labels")).unwrap().count();
     // Frames 0 and 10 of each sequence, unless the quotas filled up first.
     assert!((2..=4).contains(&frames), "{frames}");
-    assert!(write_patches(&[], &patch_config, dir.path(), |_| {}).is_err());
+    assert!(write_patches(&[], &patch_config, &parent.path().join("none"), |_| {}).is_err());
+    assert!(!parent.path().join("none").exists() && !parent.path().join("none.partial").exists());
+    // A second export into the same, now full, folder is refused.
+    assert!(write_patches(&sequences, &patch_config, dir.path(), |_| {})
+        .unwrap_err()
+        .to_string()
+        .contains("not empty"));
 }
