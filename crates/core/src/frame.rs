@@ -45,9 +45,7 @@ impl DepthImage {
     /// The whole image in metres, 0.0 where there is no measurement.
     pub fn to_metres(&self) -> Image<f32> {
         let inv = 1.0 / self.scale;
-        let data = self.raw.data().iter().map(|&v| v as f32 * inv).collect();
-        Image::from_vec(self.width(), self.height(), 1, data).expect("same size as the raw image")
-        // invariant
+        self.raw.map(|v| [v[0] as f32 * inv])
     }
 
     /// Fraction of pixels with a measurement.

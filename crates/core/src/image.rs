@@ -29,6 +29,7 @@ impl<T: Copy> Image<T> {
 
     /// An image filled with `value`.
     pub fn filled(width: u32, height: u32, channels: u32, value: T) -> Self {
+        // Zero channels would make every pixel empty; one is the smallest image of this size.
         let n = width as usize * height as usize * channels as usize;
         Image { width, height, channels: channels.max(1), data: vec![value; n] }
     }
@@ -61,6 +62,13 @@ impl<T: Copy> Image<T> {
     /// Gives the buffer back.
     pub fn into_vec(self) -> Vec<T> {
         self.data
+    }
+
+    /// A new image with `C` channels whose every pixel is `f` of this image's pixel (infallible: the size is
+    /// derived from this image).
+    pub fn map<U: Copy, const C: usize>(&self, f: impl Fn(&[T]) -> [U; C]) -> Image<U> {
+        let data = self.data.chunks_exact(self.channels as usize).flat_map(f).collect();
+        Image { width: self.width, height: self.height, channels: C as u32, data }
     }
 
     /// The values of pixel (`x`, `y`); panics when out of bounds, like slice indexing.

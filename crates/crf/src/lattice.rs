@@ -377,6 +377,9 @@ impl Lattice {
     /// Filters `input` (n points × `channels` values, interleaved) with the Gaussian of unit standard deviation in
     /// feature space. `reverse` runs the blur axes in the opposite order, which makes it the exact adjoint
     /// (transpose) of the forward filter: ⟨K x, y⟩ = ⟨x, Kᵀ y⟩.
+    ///
+    /// # Panics
+    /// When `input` does not hold n × `channels` values (a programming error; [`crate::DenseCrf`] checks sizes).
     pub fn filter<T: Real>(&self, input: &[T], channels: usize, reverse: bool) -> Vec<T> {
         let mut out = vec![T::ZERO; self.n * channels];
         self.filter_into(input, channels, reverse, &Scaling::default(), &mut out, &mut Workspace::default());

@@ -111,6 +111,18 @@ impl DenseCrfConfig {
         DenseCrf::new(classes, terms, ClassMatrix::potts(classes, 1.0))
     }
 
+    /// Checks that every kernel standard deviation is positive and every weight finite.
+    pub fn validate(&self) -> Result<(), CrfError> {
+        let sigmas = [self.sxy_gauss, self.sxy_bilateral, self.srgb, self.xyz_gauss, self.xyz_bilateral];
+        if sigmas.iter().any(|&s| !(s.is_finite() && s > 0.0)) {
+            return Err(CrfError::Invalid("kernel standard deviations must be positive".into()));
+        }
+        if !(self.compat_gauss.is_finite() && self.compat_bilateral.is_finite()) {
+            return Err(CrfError::Invalid("kernel weights must be finite".into()));
+        }
+        Ok(())
+    }
+
     /// The smoothness and appearance kernels of the seed's eq. 3 for an image (positions in pixels, or 3D points
     /// when `depth` is given), without weights: CRF-RNN learns those.
     pub fn kernels(
@@ -124,10 +136,7 @@ impl DenseCrfConfig {
         if n == 0 || rgb.len() != n * 3 {
             return Err(CrfError::Invalid(format!("image has {} values, expected {width}×{height}×3", rgb.len())));
         }
-        let sigmas = [self.sxy_gauss, self.sxy_bilateral, self.srgb, self.xyz_gauss, self.xyz_bilateral];
-        if sigmas.iter().any(|&s| !(s.is_finite() && s > 0.0)) {
-            return Err(CrfError::Invalid("kernel standard deviations must be positive".into()));
-        }
+        self.validate()?;
         let (smooth, appearance, smooth_dim, appearance_dim) = match depth {
             None => (
                 kernel::position_features(width, height, self.sxy_gauss),

@@ -127,8 +127,15 @@ pub struct DenseCrf {
 /// The marginals after each iteration, kept for the backward pass.
 #[derive(Debug, Clone)]
 pub struct MeanFieldTrace<T> {
-    /// `Q⁰ … Q^T`, each n × L (pixel-major).
+    /// `Q⁰ … Q^T`, each n × L (pixel-major); never empty when made by [`DenseCrf::forward`].
     pub q: Vec<Vec<T>>,
+}
+
+impl<T> MeanFieldTrace<T> {
+    /// The final marginals `Q^T` (empty for an empty trace).
+    pub fn last(&self) -> &[T] {
+        self.q.last().map_or(&[], |q| q)
+    }
 }
 
 /// Gradients of a loss with respect to the CRF's inputs and parameters.
@@ -228,13 +235,15 @@ impl DenseCrf {
     /// Runs `iterations` mean-field steps from `unary` (n × L energies, pixel-major); returns every Q.
     pub fn forward<T: Real>(&self, unary: &[T], iterations: usize) -> Result<MeanFieldTrace<T>, CrfError> {
         self.check_unary(unary)?;
-        let mut qs = vec![initial_marginals(unary, self.classes)];
+        let mut qs = Vec::with_capacity(iterations + 1);
+        let mut q = initial_marginals(unary, self.classes);
         let mut state = IterationState::new(self.terms.len());
         for _ in 0..iterations {
             let mut next = vec![T::ZERO; unary.len()];
-            self.step(unary, qs.last().expect("Q⁰ is always there"), &mut next, &mut state); // invariant
-            qs.push(next);
+            self.step(unary, &q, &mut next, &mut state);
+            qs.push(std::mem::replace(&mut q, next));
         }
+        qs.push(q);
         Ok(MeanFieldTrace { q: qs })
     }
 

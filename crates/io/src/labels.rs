@@ -22,9 +22,7 @@ pub fn read_label_png(path: &Path) -> Result<Image<u8>> {
 
 /// Colours a label image with each material's display colour (unknown: black).
 pub fn colourise(labels: &Image<u8>) -> Image<u8> {
-    let data = labels.data().iter().flat_map(|&l| label_colour(l)).collect();
-    Image::from_vec(labels.width(), labels.height(), 3, data).expect("3 values per label")
-    // invariant
+    labels.map(|l| label_colour(l[0]))
 }
 
 /// Writes the colour-coded version of a label image as an RGB PNG.

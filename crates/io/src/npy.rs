@@ -99,17 +99,20 @@ pub fn read_npy(path: &Path) -> Result<NpyArray> {
     };
     let data = match descr {
         "<f4" => NpyData::F32(take(4)?.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect()),
-        "<f8" => {
-            NpyData::F64(take(8)?.chunks_exact(8).map(|c| f64::from_le_bytes(c.try_into().expect("8 bytes"))).collect())
-        }
+        "<f8" => NpyData::F64(take(8)?.chunks_exact(8).map(|c| f64::from_le_bytes(bytes8(c))).collect()),
         "<i4" => NpyData::I32(take(4)?.chunks_exact(4).map(|c| i32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect()),
-        "<i8" => {
-            NpyData::I64(take(8)?.chunks_exact(8).map(|c| i64::from_le_bytes(c.try_into().expect("8 bytes"))).collect())
-        }
+        "<i8" => NpyData::I64(take(8)?.chunks_exact(8).map(|c| i64::from_le_bytes(bytes8(c))).collect()),
         "|u1" | "<u1" => NpyData::U8(take(1)?.to_vec()),
         other => return Err(bad(&format!("unsupported dtype {other}"))),
     };
     Ok(NpyArray { shape, data })
+}
+
+/// The first 8 bytes of a chunk from `chunks_exact(8)`.
+fn bytes8(c: &[u8]) -> [u8; 8] {
+    let mut b = [0u8; 8];
+    b.copy_from_slice(&c[..8]);
+    b
 }
 
 /// Writes a `.npy` file (version 1.0), atomically.

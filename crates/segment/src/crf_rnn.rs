@@ -19,6 +19,7 @@ use burn::module::{Module, Param};
 use burn::tensor::{DType, Device, Shape, Tensor, TensorData};
 
 use crate::crf_rnn_host::{backward_host, forward_host, BatchShape, CrfRnnConfig, HostForward, HostGradients};
+use crate::SegmentError;
 
 /// The CRF-RNN operation: `Q = CRF-RNN(logits; W, μ | image)`.
 #[backend_extension(Flex, Autodiff)]
@@ -50,8 +51,8 @@ enum HostValues {
 
 fn to_host<B: Backend>(tensor: FloatTensor<B>) -> Host<B> {
     let device = tensor.device();
-    // Flex reads synchronously; an error here means the backend cannot read back at all (an invariant of the
-    // CPU backends this layer is registered for).
+    // Invariant: the op is registered for Flex (and Autodiff over it) only, which reads back synchronously and
+    // stores floats; these expectations hold for every tensor it can be given.
     let data = burn::tensor::try_read_sync(B::float_into_data(tensor))
         .expect("backend supports synchronous reads")
         .expect("tensor data can be read");
@@ -104,8 +105,8 @@ fn run<B: Backend>(
         HostValues::F32(v) => v.clone(),
         HostValues::F64(v) => v.iter().map(|&x| x as f32).collect(),
     };
-    // Shapes were checked by the module; a mismatch here is a programming error of the caller.
-    let failed = |e: crate::SegmentError| -> ! { panic!("CRF-RNN forward: {e}") };
+    // `crf_rnn` checked shapes, parameters and finiteness, so the host forward cannot refuse its input (invariant).
+    let failed = |e: SegmentError| -> ! { panic!("CRF-RNN forward on validated input: {e}") };
     match logits.values {
         HostValues::F64(ref l) => {
             let (q, saved) =
@@ -215,21 +216,40 @@ impl<B: CrfRnnBackend, C: CheckpointStrategy> CrfRnnBackend for Autodiff<B, C> {
     }
 }
 
-/// `Q = CRF-RNN(logits; weights, compatibility | image)` on tensors (see [`CrfRnnBackend::crf_rnn`]).
+/// `Q = CRF-RNN(logits; weights, compatibility | image)` on tensors (see [`CrfRnnBackend::crf_rnn`]). Shapes,
+/// kernel parameters and finiteness are checked here, so the operation itself only meets valid input.
 pub fn crf_rnn(
     logits: Tensor<4>,
     weights: Tensor<3>,
     compatibility: Tensor<2>,
     image: Tensor<4>,
     config: CrfRnnConfig,
-) -> Tensor<4> {
-    Tensor::from_dispatch(<Dispatch as CrfRnnBackend>::crf_rnn(
+) -> Result<Tensor<4>, SegmentError> {
+    let [b, l, h, w] = logits.dims();
+    let [ib, ic, ih, iw] = image.dims();
+    let [k, wl, wl2] = weights.dims();
+    let [cl, cl2] = compatibility.dims();
+    if (ib, ic, ih, iw) != (b, 3, h, w) || (k, wl, wl2) != (2, l, l) || (cl, cl2) != (l, l) || l == 0 {
+        return Err(SegmentError::Shape(format!(
+            "CRF-RNN: logits [{b}, {l}, {h}, {w}], image [{ib}, {ic}, {ih}, {iw}], weights [{k}, {wl}, {wl2}], \
+             compatibility [{cl}, {cl2}]: expected image [B, 3, H, W], weights [2, L, L], compatibility [L, L], L > 0"
+        )));
+    }
+    config.crf.validate()?;
+    let finite = |t: Tensor<1>| t.is_finite().all().into_scalar::<bool>();
+    if !finite(logits.clone().flatten(0, 3))
+        || !finite(weights.clone().flatten(0, 2))
+        || !finite(compatibility.clone().flatten(0, 1))
+    {
+        return Err(SegmentError::Shape("CRF-RNN: logits or parameters are not finite".into()));
+    }
+    Ok(Tensor::from_dispatch(<Dispatch as CrfRnnBackend>::crf_rnn(
         logits.into_dispatch(),
         weights.into_dispatch(),
         compatibility.into_dispatch(),
         image.into_dispatch(),
         config,
-    ))
+    )))
 }
 
 /// The CRF-RNN layer with learned kernel weights W [2, L, L] (initialised `w_k I` from the config) and
@@ -263,15 +283,7 @@ impl CrfRnn {
     }
 
     /// Marginals Q [B, L, H, W] for `logits` [B, L, H, W] and `image` [B, 3, H, W] (0–255).
-    pub fn forward(&self, logits: Tensor<4>, image: Tensor<4>) -> Result<Tensor<4>, crate::SegmentError> {
-        let [b, l, h, w] = logits.dims();
-        let [ib, ic, ih, iw] = image.dims();
-        let [_, wl, _] = self.weights.val().dims();
-        if (ib, ic, ih, iw) != (b, 3, h, w) || wl != l {
-            return Err(crate::SegmentError::Shape(format!(
-                "CRF-RNN: logits [{b}, {l}, {h}, {w}], image [{ib}, {ic}, {ih}, {iw}], layer for {wl} classes"
-            )));
-        }
-        Ok(crf_rnn(logits, self.weights.val(), self.compatibility.val(), image, self.config.clone()))
+    pub fn forward(&self, logits: Tensor<4>, image: Tensor<4>) -> Result<Tensor<4>, SegmentError> {
+        crf_rnn(logits, self.weights.val(), self.compatibility.val(), image, self.config.clone())
     }
 }

@@ -89,17 +89,17 @@ pub fn forward_host<T: Real>(
     config: &CrfRnnConfig,
 ) -> Result<(Vec<T>, HostForward<T>), SegmentError> {
     let (l, n) = (shape.classes, shape.pixels());
-    let expect = |what: &str, got: usize, want: usize| {
+    let check = |what: &str, got: usize, want: usize| {
         if got == want {
             Ok(())
         } else {
             Err(SegmentError::Shape(format!("CRF-RNN {what} has {got} values, expected {want}")))
         }
     };
-    expect("logits", logits.len(), shape.batch * l * n)?;
-    expect("kernel weights", weights.len(), 2 * l * l)?;
-    expect("compatibility", compatibility.len(), l * l)?;
-    expect("image", image.len(), shape.batch * 3 * n)?;
+    check("logits", logits.len(), shape.batch * l * n)?;
+    check("kernel weights", weights.len(), 2 * l * l)?;
+    check("compatibility", compatibility.len(), l * l)?;
+    check("image", image.len(), shape.batch * 3 * n)?;
     let to_f64 = |v: &[T]| v.iter().map(|x| x.to_f64()).collect::<Vec<f64>>();
     let weight = |k: usize| ClassMatrix::new(l, to_f64(&weights[k * l * l..(k + 1) * l * l]));
     let mut out = Vec::with_capacity(logits.len());
@@ -115,7 +115,7 @@ pub fn forward_host<T: Real>(
         let unary: Vec<T> =
             planar_to_interleaved(&logits[b * l * n..(b + 1) * l * n], l).into_iter().map(|v| -v).collect();
         let trace = crf.forward(&unary, config.iterations)?;
-        out.extend(interleaved_to_planar(trace.q.last().expect("Q⁰ is always there"), l)); // invariant
+        out.extend(interleaved_to_planar(trace.last(), l));
         crfs.push(crf);
         traces.push(trace);
     }

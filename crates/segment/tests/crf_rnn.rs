@@ -34,7 +34,7 @@ fn backward_matches_finite_differences_in_f64() {
         iterations: 5,
     };
     let loss = |lg: Tensor<4>, wt: Tensor<3>, cp: Tensor<2>| -> Tensor<1> {
-        let q = crf_rnn(lg, wt, cp, tensor(&image, [b, 3, h, w], &device), config.clone());
+        let q = crf_rnn(lg, wt, cp, tensor(&image, [b, 3, h, w], &device), config.clone()).unwrap();
         (q * tensor(&target, [b, l, h, w], &device)).sum()
     };
     let lg = tensor(&logits, [b, l, h, w], &device).require_grad();
@@ -112,5 +112,16 @@ fn potts_initialised_layer_equals_dense_crf_inference() {
         Tensor::zeros([1, 3, h, w + 1], &device),
     );
     assert!(bad.is_err());
+    let mut with_nan = logits_for_nan(l, h, w);
+    with_nan[3] = f32::NAN;
+    let nan = layer.forward(
+        Tensor::from_data(TensorData::new(with_nan, [1, l, h, w]), &device),
+        Tensor::zeros([1, 3, h, w], &device),
+    );
+    assert!(nan.unwrap_err().to_string().contains("not finite"));
     let _ = planar_to_interleaved(&[0f32; 4], 2);
+}
+
+fn logits_for_nan(l: usize, h: usize, w: usize) -> Vec<f32> {
+    vec![0.5; l * h * w]
 }

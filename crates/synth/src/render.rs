@@ -76,40 +76,39 @@ impl<'a> Renderer<'a> {
     /// Renders the view of `camera` (its distortion is ignored: the image is an ideal pinhole) at
     /// `world_from_camera`. `exposure` scales the colour (auto-exposure jitter).
     pub fn render(&self, camera: &PinholeCamera, world_from_camera: &Pose, exposure: f32) -> RenderedView {
-        let (w, h) = (camera.width as usize, camera.height as usize);
+        let w = camera.width as usize;
         let visible = self.scene.subset(|b| in_frustum(b, camera, world_from_camera));
-        let rows: Vec<Vec<RaySample>> = (0..h)
-            .into_par_iter()
-            .map(|y| {
+        let (iw, ih) = (camera.width, camera.height);
+        let mut view = RenderedView {
+            colour: Image::filled(iw, ih, 3, 0u8),
+            depth: Image::filled(iw, ih, 1, 0f32),
+            labels: Image::filled(iw, ih, 1, UNKNOWN_LABEL),
+            incidence: Image::filled(iw, ih, 1, 0f32),
+        };
+        // Each row writes straight into the four images.
+        view.colour
+            .data_mut()
+            .par_chunks_mut(w * 3)
+            .zip(view.depth.data_mut().par_chunks_mut(w))
+            .zip(view.labels.data_mut().par_chunks_mut(w))
+            .zip(view.incidence.data_mut().par_chunks_mut(w))
+            .enumerate()
+            .for_each(|(y, (((colour, depth), labels), incidence))| {
                 let mut hint = None;
-                (0..w)
-                    .map(|x| {
-                        let d_camera =
-                            Vector3::new((x as f64 - camera.cx) / camera.fx, (y as f64 - camera.cy) / camera.fy, 1.0);
-                        let norm = d_camera.norm();
-                        let direction = world_from_camera.rotation * (d_camera / norm);
-                        let origin = Point3::from(world_from_camera.translation.vector);
-                        self.primary(&visible, &origin, &direction, 1.0 / norm, &mut hint)
-                    })
-                    .collect()
-            })
-            .collect();
-        let mut colour = Vec::with_capacity(w * h * 3);
-        let (mut depth, mut labels, mut incidence) =
-            (Vec::with_capacity(w * h), Vec::with_capacity(w * h), Vec::with_capacity(w * h));
-        for (c, z, l, i) in rows.into_iter().flatten() {
-            colour.extend(c.map(|v| (v * exposure * 255.0).round().clamp(0.0, 255.0) as u8));
-            depth.push(z);
-            labels.push(l);
-            incidence.push(i);
-        }
-        let (w, h) = (w as u32, h as u32);
-        RenderedView {
-            colour: Image::from_vec(w, h, 3, colour).expect("3 values per pixel"), // invariant: built above
-            depth: Image::from_vec(w, h, 1, depth).expect("1 value per pixel"),
-            labels: Image::from_vec(w, h, 1, labels).expect("1 value per pixel"),
-            incidence: Image::from_vec(w, h, 1, incidence).expect("1 value per pixel"),
-        }
+                for x in 0..w {
+                    let d_camera =
+                        Vector3::new((x as f64 - camera.cx) / camera.fx, (y as f64 - camera.cy) / camera.fy, 1.0);
+                    let norm = d_camera.norm();
+                    let direction = world_from_camera.rotation * (d_camera / norm);
+                    let origin = Point3::from(world_from_camera.translation.vector);
+                    let (c, z, l, i) = self.primary(&visible, &origin, &direction, 1.0 / norm, &mut hint);
+                    for (out, v) in colour[x * 3..x * 3 + 3].iter_mut().zip(c) {
+                        *out = (v * exposure * 255.0).round().clamp(0.0, 255.0) as u8;
+                    }
+                    (depth[x], labels[x], incidence[x]) = (z, l, i);
+                }
+            });
+        view
     }
 
     /// `z_per_t` converts distance along the ray to depth along the optical axis.
@@ -252,45 +251,39 @@ pub fn sensor_depth(view: &RenderedView, config: &DepthNoiseConfig, scale: f32, 
         }
     };
     if !config.enabled {
-        let data = z.iter().map(|&d| if d > 0.0 { quantise(d as f64) } else { 0 }).collect();
-        return Image::from_vec(w as u32, h as u32, 1, data).expect("1 value per pixel");
-        // invariant
+        return view.depth.map(|d| [if d[0] > 0.0 { quantise(d[0] as f64) } else { 0 }]);
     }
     let mut frame_rng = Rng::derive(seed, u64::MAX);
     let range = frame_rng.range(config.min_range, config.max_range);
     let labels = view.labels.data();
     let incidence = view.incidence.data();
-    let data: Vec<u16> = (0..h)
-        .into_par_iter()
-        .flat_map_iter(|y| {
-            let mut rng = Rng::derive(seed, y as u64);
-            (0..w)
-                .map(|x| {
-                    let i = y * w + x;
-                    let d = z[i];
-                    let no_return = matches!(
-                        Material::from_label(labels[i]),
-                        Some(Material::Glass | Material::Mirror | Material::Sky) | None
-                    );
-                    if d <= 0.0 || no_return || d as f64 > range || incidence[i] < config.min_incidence {
-                        return 0;
-                    }
-                    let nearer_neighbour = [(x.wrapping_sub(1), y), (x + 1, y), (x, y.wrapping_sub(1)), (x, y + 1)]
-                        .into_iter()
-                        .filter(|&(nx, ny)| nx < w && ny < h)
-                        .any(|(nx, ny)| {
-                            let n = z[ny * w + nx];
-                            n > 0.0 && d - n > config.edge_jump * d
-                        });
-                    if nearer_neighbour && rng.chance(0.85) {
-                        return 0;
-                    }
-                    let zm = d as f64;
-                    let sigma = config.sigma_a + config.sigma_b * (zm - 0.4).powi(2);
-                    quantise(zm + sigma * rng.normal())
-                })
-                .collect::<Vec<_>>()
-        })
-        .collect();
-    Image::from_vec(w as u32, h as u32, 1, data).expect("1 value per pixel") // invariant
+    let mut out = Image::filled(w as u32, h as u32, 1, 0u16);
+    out.data_mut().par_chunks_mut(w).enumerate().for_each(|(y, row)| {
+        let mut rng = Rng::derive(seed, y as u64);
+        for (x, value) in row.iter_mut().enumerate() {
+            let i = y * w + x;
+            let d = z[i];
+            let no_return = matches!(
+                Material::from_label(labels[i]),
+                Some(Material::Glass | Material::Mirror | Material::Sky) | None
+            );
+            if d <= 0.0 || no_return || d as f64 > range || incidence[i] < config.min_incidence {
+                continue;
+            }
+            let nearer_neighbour = [(x.wrapping_sub(1), y), (x + 1, y), (x, y.wrapping_sub(1)), (x, y + 1)]
+                .into_iter()
+                .filter(|&(nx, ny)| nx < w && ny < h)
+                .any(|(nx, ny)| {
+                    let n = z[ny * w + nx];
+                    n > 0.0 && d - n > config.edge_jump * d
+                });
+            if nearer_neighbour && rng.chance(0.85) {
+                continue;
+            }
+            let zm = d as f64;
+            let sigma = config.sigma_a + config.sigma_b * (zm - 0.4).powi(2);
+            *value = quantise(zm + sigma * rng.normal());
+        }
+    });
+    out
 }

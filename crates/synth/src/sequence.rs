@@ -179,16 +179,11 @@ impl<'a> Sequence<'a> {
             let half = 0.25 / self.config.fps;
             let before = renderer.render(&self.camera, &self.path.pose_at(t - half), exposure);
             let after = renderer.render(&self.camera, &self.path.pose_at(t + half), exposure);
-            let data = view
-                .colour
-                .data()
-                .iter()
-                .zip(before.colour.data())
-                .zip(after.colour.data())
-                .map(|((&a, &b), &c)| ((a as u16 + b as u16 + c as u16 + 1) / 3) as u8)
-                .collect();
-            Image::from_vec(view.colour.width(), view.colour.height(), 3, data).expect("same size")
-        // invariant
+            let mut blurred = view.colour.clone();
+            for ((v, &b), &c) in blurred.data_mut().iter_mut().zip(before.colour.data()).zip(after.colour.data()) {
+                *v = ((*v as u16 + b as u16 + c as u16 + 1) / 3) as u8;
+            }
+            blurred
         } else {
             view.colour.clone()
         };
