@@ -83,87 +83,6 @@ pub struct Lattice {
     neighbours: Vec<[u32; 2]>,
 }
 
-/// The body of [`Lattice::filter_into`], stamped into a portable and an AVX2 function.
-macro_rules! filter_body {
-    ($lattice:ident, $input:ident, $channels:ident, $reverse:ident, $scaling:ident, $out:ident, $workspace:ident) => {{
-        let (this, input, channels, reverse, scaling, out, workspace) =
-            ($lattice, $input, $channels, $reverse, $scaling, $out, $workspace);
-
-        assert_eq!(input.len(), this.n * channels, "input must hold n × channels values"); // caller invariant
-        assert_eq!(out.len(), this.n * channels, "output must hold n × channels values"); // caller invariant
-        let (d, m, c, n) = (this.d, this.m, channels, this.n);
-        // Splat in pixel order (sequential reads of the large input), each thread into its own lattice buffer,
-        // then add the buffers up: no atomics, and the writes stay inside the small lattice.
-        let parts = rayon::current_num_threads().max(1);
-        let chunk = n.div_ceil(parts);
-        workspace.partial.resize_with(parts, Vec::new);
-        workspace.partial.par_iter_mut().enumerate().for_each(|(t, buffer)| {
-            buffer.clear();
-            buffer.resize(m * c, T::ZERO);
-            for i in t * chunk..((t + 1) * chunk).min(n) {
-                let x = &input[i * c..i * c + c];
-                let s = scaling.input.map_or(1.0, |f| f[i]);
-                for r in 0..=d {
-                    let e = i * (d + 1) + r;
-                    let p = this.vertex[e] as usize;
-                    axpy(&mut buffer[p * c..p * c + c], T::from_f32(this.weight[e] * s), x);
-                }
-            }
-        });
-        workspace.a.resize(m * c, T::ZERO);
-        workspace.b.resize(m * c, T::ZERO);
-        let (mut values, mut next) = (std::mem::take(&mut workspace.a), std::mem::take(&mut workspace.b));
-        {
-            let partial = &workspace.partial;
-            values.par_chunks_mut(4096).enumerate().for_each(|(k, v)| {
-                let (offset, len) = (k * 4096, v.len());
-                v.copy_from_slice(&partial[0][offset..offset + len]);
-                for other in &partial[1..] {
-                    for (a, &b) in v.iter_mut().zip(&other[offset..offset + len]) {
-                        *a += b;
-                    }
-                }
-            });
-        }
-        let half = T::from_f64(0.5);
-        for step in 0..=d {
-            let j = if reverse { d - step } else { step };
-            let neighbours = &this.neighbours[j * m..(j + 1) * m];
-            let old = &values;
-            next.par_chunks_mut(c).with_min_len(512).zip(neighbours.par_iter()).enumerate().for_each(
-                |(p, (acc, pair))| {
-                    acc.copy_from_slice(&old[p * c..p * c + c]);
-                    for &q in pair {
-                        if q != NONE {
-                            axpy(acc, half, &old[q as usize * c..q as usize * c + c]);
-                        }
-                    }
-                },
-            );
-            std::mem::swap(&mut values, &mut next);
-        }
-        let alpha = T::from_f64(1.0 / (1.0 + 2f64.powi(-(d as i32))));
-        out.par_chunks_mut(c).with_min_len(512).enumerate().for_each(|(i, o)| {
-            o.fill(T::ZERO);
-            for r in 0..=d {
-                let e = i * (d + 1) + r;
-                let p = this.vertex[e] as usize;
-                axpy(o, T::from_f32(this.weight[e]) * alpha, &values[p * c..p * c + c]);
-            }
-            let s_in = scaling.input.map_or(1.0, |f| f[i]);
-            if let Some(w) = scaling.subtract_self {
-                axpy(o, -T::from_f32(w[i] * s_in), &input[i * c..i * c + c]);
-            }
-            if let Some(s_out) = scaling.output {
-                let s = T::from_f32(s_out[i]);
-                o.iter_mut().for_each(|v| *v = *v * s);
-            }
-        });
-        workspace.a = values;
-        workspace.b = next;
-    }};
-}
-
 impl Lattice {
     /// Builds the lattice for `n = features.len() / d` points with `d`-dimensional features (row-major, one point
     /// after another). Features are in units of the kernel's standard deviation (position / θ).
@@ -398,41 +317,78 @@ impl Lattice {
         out: &mut [T],
         workspace: &mut Workspace<T>,
     ) {
-        #[cfg(target_arch = "x86_64")]
-        if std::is_x86_feature_detected!("avx2") {
-            // SAFETY: `filter_avx2` only needs AVX2, which the CPU has (checked just above).
-            unsafe { self.filter_avx2(input, channels, reverse, scaling, out, workspace) };
-            return;
+        assert_eq!(input.len(), self.n * channels, "input must hold n × channels values"); // caller invariant
+        assert_eq!(out.len(), self.n * channels, "output must hold n × channels values"); // caller invariant
+        let (d, m, c, n) = (self.d, self.m, channels, self.n);
+        // Splat in pixel order (sequential reads of the large input), each thread into its own lattice buffer,
+        // then add the buffers up: no atomics, and the writes stay inside the small lattice.
+        let parts = rayon::current_num_threads().max(1);
+        let chunk = n.div_ceil(parts);
+        workspace.partial.resize_with(parts, Vec::new);
+        workspace.partial.par_iter_mut().enumerate().for_each(|(t, buffer)| {
+            buffer.clear();
+            buffer.resize(m * c, T::ZERO);
+            for i in t * chunk..((t + 1) * chunk).min(n) {
+                let x = &input[i * c..i * c + c];
+                let s = scaling.input.map_or(1.0, |f| f[i]);
+                for r in 0..=d {
+                    let e = i * (d + 1) + r;
+                    let p = self.vertex[e] as usize;
+                    axpy(&mut buffer[p * c..p * c + c], T::from_f32(self.weight[e] * s), x);
+                }
+            }
+        });
+        workspace.a.resize(m * c, T::ZERO);
+        workspace.b.resize(m * c, T::ZERO);
+        let (mut values, mut next) = (std::mem::take(&mut workspace.a), std::mem::take(&mut workspace.b));
+        {
+            let partial = &workspace.partial;
+            values.par_chunks_mut(4096).enumerate().for_each(|(k, v)| {
+                let (offset, len) = (k * 4096, v.len());
+                v.copy_from_slice(&partial[0][offset..offset + len]);
+                for other in &partial[1..] {
+                    for (a, &b) in v.iter_mut().zip(&other[offset..offset + len]) {
+                        *a += b;
+                    }
+                }
+            });
         }
-        self.filter_portable(input, channels, reverse, scaling, out, workspace);
-    }
-
-    fn filter_portable<T: Real>(
-        &self,
-        input: &[T],
-        channels: usize,
-        reverse: bool,
-        scaling: &Scaling,
-        out: &mut [T],
-        workspace: &mut Workspace<T>,
-    ) {
-        filter_body!(self, input, channels, reverse, scaling, out, workspace);
-    }
-
-    /// The same code compiled for AVX2 (8 f32 lanes instead of SSE2's 4): the closures inside inherit the target
-    /// feature only when written in this function, hence the macro.
-    #[cfg(target_arch = "x86_64")]
-    #[target_feature(enable = "avx2")]
-    unsafe fn filter_avx2<T: Real>(
-        &self,
-        input: &[T],
-        channels: usize,
-        reverse: bool,
-        scaling: &Scaling,
-        out: &mut [T],
-        workspace: &mut Workspace<T>,
-    ) {
-        filter_body!(self, input, channels, reverse, scaling, out, workspace);
+        let half = T::from_f64(0.5);
+        for step in 0..=d {
+            let j = if reverse { d - step } else { step };
+            let neighbours = &self.neighbours[j * m..(j + 1) * m];
+            let old = &values;
+            next.par_chunks_mut(c).with_min_len(512).zip(neighbours.par_iter()).enumerate().for_each(
+                |(p, (acc, pair))| {
+                    acc.copy_from_slice(&old[p * c..p * c + c]);
+                    for &q in pair {
+                        if q != NONE {
+                            axpy(acc, half, &old[q as usize * c..q as usize * c + c]);
+                        }
+                    }
+                },
+            );
+            std::mem::swap(&mut values, &mut next);
+        }
+        let alpha = T::from_f64(1.0 / (1.0 + 2f64.powi(-(d as i32))));
+        out.par_chunks_mut(c).with_min_len(512).enumerate().for_each(|(i, o)| {
+            o.fill(T::ZERO);
+            for r in 0..=d {
+                let e = i * (d + 1) + r;
+                let p = self.vertex[e] as usize;
+                axpy(o, T::from_f32(self.weight[e]) * alpha, &values[p * c..p * c + c]);
+            }
+            let s_in = scaling.input.map_or(1.0, |f| f[i]);
+            if let Some(w) = scaling.subtract_self {
+                axpy(o, -T::from_f32(w[i] * s_in), &input[i * c..i * c + c]);
+            }
+            if let Some(s_out) = scaling.output {
+                let s = T::from_f32(s_out[i]);
+                o.iter_mut().for_each(|v| *v = *v * s);
+            }
+        });
+        workspace.a = values;
+        workspace.b = next;
     }
 }
 
