@@ -5,6 +5,7 @@
 //! row-major with channels last.
 #![deny(missing_docs)]
 
+pub mod alignment;
 pub mod camera;
 pub mod error;
 pub mod frame;

@@ -3,10 +3,10 @@
 //! from a confusion matrix, as defined by Long et al. (FCN, 2015) and reported in the seed paper's tables.
 #![deny(missing_docs)]
 
-pub mod alignment;
 pub mod segmentation;
 pub mod trajectory;
 
-pub use alignment::{umeyama, Alignment};
+/// Umeyama alignment lives in `matfusion-core` (SLAM uses it too); re-exported here for evaluation code.
+pub use matfusion_core::alignment::{self, umeyama, Alignment};
 pub use segmentation::{ConfusionMatrix, SegmentationScores};
 pub use trajectory::{absolute_trajectory_error, associate, relative_pose_error, AteResult, RpeResult};

@@ -5,7 +5,7 @@ use matfusion_core::se3::rotation_angle;
 use matfusion_core::{Error, Pose, Result, Trajectory};
 use nalgebra::Point3;
 
-use crate::alignment::{umeyama, Alignment};
+use matfusion_core::alignment::{umeyama, Alignment};
 
 /// Associates two trajectories as evo does: each pose of the shorter one is paired with the nearest-in-time pose of
 /// the longer one when `|Δt| ≤ max_diff` (ties go to the earlier pose; a pose of the longer one may be used twice).

@@ -48,7 +48,7 @@ impl DatasetHeader {
 }
 
 /// An RGB-D sequence whose frames are read on demand (a sequence is never loaded whole into memory).
-pub trait Dataset: Send {
+pub trait Dataset: Send + Sync {
     /// Root, camera, depth scale and ground truth.
     fn header(&self) -> &DatasetHeader;
     /// Number of colour–depth pairs.

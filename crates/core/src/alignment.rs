@@ -2,7 +2,7 @@
 
 use nalgebra::{Matrix3, Point3, Rotation3, Translation3, UnitQuaternion, Vector3};
 
-use matfusion_core::Pose;
+use crate::Pose;
 
 /// A similarity transform `x ↦ s R x + t` that maps the source set onto the target set.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -66,7 +66,7 @@ pub fn umeyama(source: &[Point3<f64>], target: &[Point3<f64>], with_scale: bool)
 #[cfg(test)]
 mod tests {
     use super::*;
-    use matfusion_core::se3::se3_exp;
+    use crate::se3::se3_exp;
     use nalgebra::Vector6;
     use proptest::prelude::*;
 

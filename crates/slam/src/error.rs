@@ -1,0 +1,33 @@
+//! Errors of the SLAM crate. Tracking failure is not an error: it is a [`crate::TrackingState`].
+
+use thiserror::Error;
+
+/// What can go wrong in SLAM (bad input or configuration; never a lost track).
+#[derive(Debug, Error)]
+pub enum SlamError {
+    /// The feature extractor refused an image.
+    #[error("feature extraction: {0}")]
+    Features(String),
+    /// A configuration value is out of range.
+    #[error("SLAM configuration: {0}")]
+    Config(String),
+    /// A frame cannot be used (wrong size, camera mismatch).
+    #[error("frame {index}: {reason}")]
+    Frame {
+        /// Index of the frame in its sequence.
+        index: usize,
+        /// What is wrong with it.
+        reason: String,
+    },
+    /// A frame could not be read.
+    #[error("frame {index}: {message}")]
+    Input {
+        /// Index of the frame in its sequence.
+        index: usize,
+        /// The reader's error.
+        message: String,
+    },
+    /// The pose-graph solver failed (for example a graph that is not connected to the fixed node).
+    #[error("pose graph: {0}")]
+    PoseGraph(String),
+}

@@ -1,0 +1,78 @@
+//! Running the tracker over a whole sequence, with frames decoded on a second thread while the current one is
+//! tracked (reading a PNG pair costs about as much as tracking it).
+
+use std::sync::mpsc::sync_channel;
+use std::time::Instant;
+
+use matfusion_core::{Pose, RgbdFrame};
+
+use crate::error::SlamError;
+use crate::system::{FrameOutcome, Slam, SlamStats};
+
+/// The result of a run.
+#[derive(Debug, Clone)]
+pub struct RunReport {
+    /// `(frame index, timestamp, world_from_camera)` of every tracked frame, after the final optimisation.
+    pub trajectory: Vec<(usize, f64, Pose)>,
+    /// Counters.
+    pub stats: SlamStats,
+    /// Tracking time of each frame, seconds (reading excluded).
+    pub frame_seconds: Vec<f64>,
+    /// Wall time of the whole run including reading, seconds.
+    pub total_seconds: f64,
+}
+
+impl RunReport {
+    /// Median tracking time per frame, milliseconds.
+    pub fn median_ms(&self) -> f64 {
+        let mut t = self.frame_seconds.clone();
+        if t.is_empty() {
+            return 0.0;
+        }
+        t.sort_by(f64::total_cmp);
+        t[t.len() / 2] * 1e3
+    }
+
+    /// Frames per second over the whole run, reading included.
+    pub fn fps(&self) -> f64 {
+        self.frame_seconds.len() as f64 / self.total_seconds.max(1e-9)
+    }
+}
+
+/// Tracks frames `0..len` read by `read` (called from a reader thread, in order), calling `on_frame` after each, then
+/// optimises the pose graph once more. A read error stops the run and names the frame.
+pub fn run_sequence<E: std::fmt::Display + Send>(
+    slam: &mut Slam,
+    len: usize,
+    read: impl Fn(usize) -> Result<RgbdFrame, E> + Sync,
+    mut on_frame: impl FnMut(&FrameOutcome),
+) -> Result<RunReport, SlamError> {
+    let start = Instant::now();
+    let mut frame_seconds = Vec::with_capacity(len);
+    std::thread::scope(|scope| -> Result<(), SlamError> {
+        let (sender, receiver) = sync_channel(3);
+        let read = &read;
+        scope.spawn(move || {
+            for index in 0..len {
+                let frame = read(index).map_err(|e| SlamError::Input { index, message: e.to_string() });
+                let failed = frame.is_err();
+                if sender.send(frame).is_err() || failed {
+                    break;
+                }
+            }
+        });
+        for frame in receiver {
+            let outcome = slam.track(frame?)?;
+            frame_seconds.push(outcome.seconds);
+            on_frame(&outcome);
+        }
+        Ok(())
+    })?;
+    slam.finish()?;
+    Ok(RunReport {
+        trajectory: slam.trajectory(),
+        stats: slam.stats().clone(),
+        frame_seconds,
+        total_seconds: start.elapsed().as_secs_f64(),
+    })
+}

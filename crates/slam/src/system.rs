@@ -1,0 +1,711 @@
+//! The tracker and its back end: per frame, features + RANSAC for an initial pose, dense alignment against the
+//! current keyframe, keyframe selection, loop closure and pose-graph optimisation, tracking loss and relocalisation.
+
+use std::sync::Arc;
+use std::time::Instant;
+
+use matfusion_core::frame::UndistortMap;
+use matfusion_core::se3::rotation_angle;
+use matfusion_core::{DepthImage, PinholeCamera, Pose, RgbdFrame};
+use nalgebra::{Matrix6, Point3};
+use serde::{Deserialize, Serialize};
+
+use crate::error::SlamError;
+use crate::features::{grey_of, FeatureExtractor, Features, OrbConfig, OrbExtractor};
+use crate::icp::{align, IcpConfig, IcpResult};
+use crate::keyframe::{lift_features, Keyframe, KeyframeConfig, PyramidCache};
+use crate::matching::{match_by_projection, match_mutual, Match, MatchConfig};
+use crate::place::{PlaceConfig, Vocabulary};
+use crate::pose_graph::{adjoint, Edge, PoseGraph, PoseGraphConfig, Summary};
+use crate::pyramid::{FramePyramid, PyramidConfig};
+use crate::ransac::{ransac_rigid, RansacConfig, RansacFit};
+
+/// Loop-closure settings.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct LoopConfig {
+    /// Search for loop closures (and extra constraints to nearby keyframes) at every new keyframe.
+    pub enabled: bool,
+    /// Keyframes whose centre is within this distance of the new keyframe's are candidates, metres.
+    pub max_distance_m: f64,
+    /// … and whose viewing direction is within this angle, degrees.
+    pub max_angle_deg: f64,
+    /// At most this many nearby candidates are verified (closest first).
+    pub max_nearby: usize,
+    /// Best-scoring appearance candidates verified, at least `min_keyframe_gap` keyframes back.
+    pub appearance_candidates: usize,
+    /// An appearance candidate must score at least this fraction of the new keyframe's score against its
+    /// predecessor (DBoW's normalisation: the score a certain match reaches in this scene).
+    pub min_relative_score: f32,
+    /// Edges to keyframes this many or more keyframes back count as loop closures (nearer ones are local edges).
+    pub min_keyframe_gap: usize,
+    /// RANSAC inliers a candidate needs.
+    pub min_inliers: usize,
+    /// Dense overlap a verified candidate needs.
+    pub min_overlap: f32,
+    /// Huber threshold of loop edges on the Mahalanobis distance (robust against a wrong closure).
+    pub huber: f64,
+}
+
+impl Default for LoopConfig {
+    fn default() -> Self {
+        LoopConfig {
+            enabled: true,
+            max_distance_m: 0.6,
+            max_angle_deg: 35.0,
+            max_nearby: 1,
+            appearance_candidates: 2,
+            min_relative_score: 0.6,
+            min_keyframe_gap: 8,
+            min_inliers: 25,
+            min_overlap: 0.3,
+            huber: 3.0,
+        }
+    }
+}
+
+/// Tracking-loss and relocalisation settings.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct TrackingConfig {
+    /// A frame with less valid depth than this fraction is skipped (counted, not tracked).
+    pub min_valid_depth: f64,
+    /// Fewest guided matches before falling back to brute-force matching against the keyframe.
+    pub min_guided_matches: usize,
+    /// Largest plausible motion between consecutive frames; a larger dense result is a divergence, metres.
+    pub max_frame_translation_m: f64,
+    /// … degrees.
+    pub max_frame_rotation_deg: f64,
+    /// Keyframes tried when relocalising (best appearance scores first; all when there is no vocabulary yet).
+    pub relocalisation_candidates: usize,
+    /// After this many lost frames without relocalisation, a new keyframe is started at the last pose with a weak
+    /// edge to the old map (the map continues instead of stopping; loop closure can still correct it).
+    pub reinitialise_after_lost: usize,
+    /// Distance-equivalent count of independent points behind an ICP information matrix (dense residuals are
+    /// strongly correlated; using all of them would make every edge look far more certain than it is).
+    pub effective_points: f64,
+    /// Keyframe pyramids kept for alignment (the rest are rebuilt from their frames when needed).
+    pub cached_pyramids: usize,
+}
+
+impl Default for TrackingConfig {
+    fn default() -> Self {
+        TrackingConfig {
+            min_valid_depth: 0.1,
+            min_guided_matches: 40,
+            max_frame_translation_m: 0.3,
+            max_frame_rotation_deg: 30.0,
+            relocalisation_candidates: 5,
+            reinitialise_after_lost: 30,
+            effective_points: 400.0,
+            cached_pyramids: 12,
+        }
+    }
+}
+
+/// Everything the SLAM system can be tuned by (loadable from TOML; every field has a default).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct SlamConfig {
+    /// Resample frames to an ideal pinhole camera first (needed for lenses with distortion, e.g. TUM fr1).
+    pub undistort: bool,
+    /// Depth pyramid.
+    pub pyramid: PyramidConfig,
+    /// ORB extractor.
+    pub orb: OrbConfig,
+    /// Descriptor matching.
+    pub matching: MatchConfig,
+    /// RANSAC.
+    pub ransac: RansacConfig,
+    /// Dense alignment.
+    pub icp: IcpConfig,
+    /// Keyframe selection.
+    pub keyframes: KeyframeConfig,
+    /// Loop closure.
+    pub loops: LoopConfig,
+    /// Place recognition.
+    pub place: PlaceConfig,
+    /// Pose-graph optimiser.
+    pub graph: PoseGraphConfig,
+    /// Loss and relocalisation.
+    pub tracking: TrackingConfig,
+}
+
+impl Default for SlamConfig {
+    fn default() -> Self {
+        SlamConfig {
+            undistort: true,
+            pyramid: PyramidConfig::default(),
+            orb: OrbConfig::default(),
+            matching: MatchConfig::default(),
+            ransac: RansacConfig::default(),
+            icp: IcpConfig::default(),
+            keyframes: KeyframeConfig::default(),
+            loops: LoopConfig::default(),
+            place: PlaceConfig::default(),
+            graph: PoseGraphConfig::default(),
+            tracking: TrackingConfig::default(),
+        }
+    }
+}
+
+impl SlamConfig {
+    /// Checks value ranges.
+    pub fn validate(&self) -> Result<(), SlamError> {
+        let bad = |what: &str| Err(SlamError::Config(what.to_string()));
+        if self.pyramid.levels == 0 || self.pyramid.finest_level > 3 {
+            return bad("pyramid.levels must be ≥ 1 and pyramid.finest_level ≤ 3");
+        }
+        if !(self.pyramid.min_depth_m > 0.0 && self.pyramid.max_depth_m > self.pyramid.min_depth_m) {
+            return bad("pyramid depth range must satisfy 0 < min_depth_m < max_depth_m");
+        }
+        if self.icp.iterations.is_empty() || self.icp.iterations.iter().all(|&n| n == 0) {
+            return bad("icp.iterations must list at least one level with iterations");
+        }
+        if self.orb.max_features < 8 || self.orb.levels == 0 || self.orb.scale_factor <= 1.0 {
+            return bad("orb needs max_features ≥ 8, levels ≥ 1, scale_factor > 1");
+        }
+        if self.ransac.inlier_threshold_m <= 0.0 || !(0.0..1.0).contains(&self.ransac.confidence) {
+            return bad("ransac needs inlier_threshold_m > 0 and confidence in [0, 1)");
+        }
+        if self.place.words < 2 {
+            return bad("place.words must be ≥ 2");
+        }
+        Ok(())
+    }
+}
+
+/// The tracker's state after a frame.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub enum TrackingState {
+    /// The frame was aligned to the map.
+    Tracking,
+    /// Alignment failed (too few inliers, dense divergence); the frame has no pose.
+    Lost,
+    /// The frame had too little valid depth and was not tracked.
+    SkippedNoDepth,
+}
+
+/// What happened to one frame.
+#[derive(Debug, Clone)]
+pub struct FrameOutcome {
+    /// Index of the frame.
+    pub index: usize,
+    /// State after it.
+    pub state: TrackingState,
+    /// `world_from_camera` at the time of tracking (later optimisation moves it; see [`Slam::trajectory`]).
+    pub world_from_camera: Option<Pose>,
+    /// Whether it became a keyframe.
+    pub keyframe: bool,
+    /// Loop closures found at this frame.
+    pub loop_closures: usize,
+    /// Whether the tracker relocalised at this frame.
+    pub relocalised: bool,
+    /// Tracking time, seconds.
+    pub seconds: f64,
+}
+
+/// One frame's pose, kept relative to its keyframe so pose-graph corrections carry over to every frame.
+#[derive(Debug, Clone, Copy)]
+struct FramePose {
+    index: usize,
+    timestamp: f64,
+    keyframe: usize,
+    keyframe_from_camera: Pose,
+}
+
+/// Counters over a run.
+#[derive(Debug, Clone, Default, PartialEq, Serialize)]
+pub struct SlamStats {
+    /// Frames given to the tracker.
+    pub frames: usize,
+    /// Keyframes made.
+    pub keyframes: usize,
+    /// Loop-closure edges (to keyframes at least `min_keyframe_gap` back).
+    pub loop_closures: usize,
+    /// Extra edges to nearby, recent keyframes.
+    pub local_edges: usize,
+    /// Frames with no pose because tracking was lost.
+    pub lost_frames: usize,
+    /// Frames skipped for lack of depth.
+    pub skipped_frames: usize,
+    /// Relocalisations after loss.
+    pub relocalisations: usize,
+    /// Restarts after long loss.
+    pub reinitialisations: usize,
+    /// Pose-graph optimisations run.
+    pub optimisations: usize,
+    /// Frames whose initial pose came from RANSAC on features (the rest used the constant-velocity prediction).
+    pub ransac_initialised: usize,
+}
+
+/// Frame data prepared for tracking.
+struct Prepared {
+    frame: Arc<RgbdFrame>,
+    pyramid: Arc<FramePyramid>,
+    features: Features,
+}
+
+/// The RGB-D SLAM system. Feed frames in order with [`Slam::track`]; read poses with [`Slam::trajectory`].
+/// Not shareable across threads while tracking (`&mut self`); it parallelises internally with rayon.
+pub struct Slam {
+    config: SlamConfig,
+    camera: PinholeCamera,
+    undistort: Option<UndistortMap>,
+    extractor: Box<dyn FeatureExtractor>,
+    keyframes: Vec<Keyframe>,
+    pyramids: PyramidCache,
+    graph: PoseGraph,
+    vocabulary: Option<Vocabulary>,
+    frames: Vec<FramePose>,
+    state: TrackingState,
+    reference: Option<usize>,
+    last_keyframe_from_camera: Pose,
+    /// `previous_from_current` of the last tracked step, for the constant-velocity prediction.
+    velocity: Pose,
+    lost_since: usize,
+    stats: SlamStats,
+}
+
+impl Slam {
+    /// A SLAM system for frames from `camera`, with kornia's ORB.
+    pub fn new(config: SlamConfig, camera: PinholeCamera) -> Result<Self, SlamError> {
+        let extractor = Box::new(OrbExtractor::new(&config.orb));
+        Self::with_extractor(config, camera, extractor)
+    }
+
+    /// As [`Slam::new`] with another feature extractor.
+    pub fn with_extractor(
+        config: SlamConfig,
+        camera: PinholeCamera,
+        extractor: Box<dyn FeatureExtractor>,
+    ) -> Result<Self, SlamError> {
+        config.validate()?;
+        camera.validate().map_err(|e| SlamError::Config(e.to_string()))?;
+        let cached_pyramids = config.tracking.cached_pyramids;
+        let undistort = (config.undistort && !camera.distortion.is_zero()).then(|| UndistortMap::new(&camera));
+        Ok(Slam {
+            config,
+            camera,
+            undistort,
+            extractor,
+            keyframes: Vec::new(),
+            pyramids: PyramidCache::new(cached_pyramids),
+            graph: PoseGraph::new(),
+            vocabulary: None,
+            frames: Vec::new(),
+            state: TrackingState::Lost,
+            reference: None,
+            last_keyframe_from_camera: Pose::identity(),
+            velocity: Pose::identity(),
+            lost_since: 0,
+            stats: SlamStats::default(),
+        })
+    }
+
+    /// The camera tracking works in (the input camera without distortion).
+    pub fn tracking_camera(&self) -> PinholeCamera {
+        self.camera.undistorted()
+    }
+
+    /// Counters so far.
+    pub fn stats(&self) -> &SlamStats {
+        &self.stats
+    }
+
+    /// The keyframes so far.
+    pub fn keyframes(&self) -> &[Keyframe] {
+        &self.keyframes
+    }
+
+    /// `world_from_keyframe` of keyframe `id`, as optimised so far.
+    pub fn keyframe_pose(&self, id: usize) -> Pose {
+        self.graph.nodes[id]
+    }
+
+    /// `(frame index, timestamp, world_from_camera)` of every tracked frame, with the latest optimised keyframes.
+    pub fn trajectory(&self) -> Vec<(usize, f64, Pose)> {
+        self.frames
+            .iter()
+            .map(|f| (f.index, f.timestamp, self.graph.nodes[f.keyframe] * f.keyframe_from_camera))
+            .collect()
+    }
+
+    /// Optimises the pose graph a last time (call after the last frame).
+    pub fn finish(&mut self) -> Result<Option<Summary>, SlamError> {
+        if self.graph.edges.is_empty() {
+            return Ok(None);
+        }
+        self.optimise().map(Some)
+    }
+
+    fn optimise(&mut self) -> Result<Summary, SlamError> {
+        self.stats.optimisations += 1;
+        self.graph.optimise(&self.config.graph)
+    }
+
+    fn check_frame(&self, frame: &RgbdFrame) -> Result<(), SlamError> {
+        let (w, h) = (frame.colour.width(), frame.colour.height());
+        if (w, h) != (self.camera.width, self.camera.height) || (frame.depth.width(), frame.depth.height()) != (w, h) {
+            return Err(SlamError::Frame {
+                index: frame.index,
+                reason: format!(
+                    "colour {w}×{h}, depth {}×{} but the camera is {}×{}",
+                    frame.depth.width(),
+                    frame.depth.height(),
+                    self.camera.width,
+                    self.camera.height
+                ),
+            });
+        }
+        if !frame.timestamp.is_finite() {
+            return Err(SlamError::Frame { index: frame.index, reason: "timestamp is not finite".into() });
+        }
+        Ok(())
+    }
+
+    fn prepare(&self, frame: RgbdFrame) -> Result<Prepared, SlamError> {
+        let frame = match &self.undistort {
+            Some(map) => {
+                let (colour, raw) =
+                    rayon::join(|| map.remap_colour(&frame.colour), || map.remap_depth(&frame.depth.raw));
+                RgbdFrame {
+                    colour,
+                    depth: DepthImage { raw, scale: frame.depth.scale },
+                    camera: frame.camera.undistorted(),
+                    ..frame
+                }
+            }
+            None => RgbdFrame { camera: frame.camera.undistorted(), ..frame },
+        };
+        let (pyramid, features) = rayon::join(
+            || FramePyramid::new(&frame, &self.config.pyramid),
+            || self.extractor.extract(&grey_of(&frame.colour), frame.colour.width(), frame.colour.height()),
+        );
+        Ok(Prepared { frame: Arc::new(frame), pyramid: Arc::new(pyramid), features: features? })
+    }
+
+    /// Tracks one frame. Errors are for unusable input only; a failed alignment is [`TrackingState::Lost`].
+    pub fn track(&mut self, frame: RgbdFrame) -> Result<FrameOutcome, SlamError> {
+        let start = Instant::now();
+        self.check_frame(&frame)?;
+        self.stats.frames += 1;
+        let (index, timestamp) = (frame.index, frame.timestamp);
+        let mut outcome = FrameOutcome {
+            index,
+            state: TrackingState::SkippedNoDepth,
+            world_from_camera: None,
+            keyframe: false,
+            loop_closures: 0,
+            relocalised: false,
+            seconds: 0.0,
+        };
+        if frame.depth.valid_fraction() < self.config.tracking.min_valid_depth {
+            self.stats.skipped_frames += 1;
+            outcome.seconds = start.elapsed().as_secs_f64();
+            return Ok(outcome);
+        }
+        let tracking = self.state == TrackingState::Tracking && self.reference.is_some();
+        let prepared = self.prepare(frame)?;
+
+        let Some(reference) = self.reference.filter(|_| !self.keyframes.is_empty()) else {
+            // The first usable frame founds the map.
+            let id = self.add_keyframe(prepared, Pose::identity());
+            self.record(index, timestamp, id, Pose::identity());
+            return Ok(self.finish_outcome(outcome, start, true));
+        };
+
+        let result = if tracking {
+            self.track_against(reference, &prepared)
+        } else {
+            self.relocalise(&prepared).inspect(|_| {
+                outcome.relocalised = true;
+                self.stats.relocalisations += 1;
+            })
+        };
+
+        let Some((reference, keyframe_from_camera, icp)) = result else {
+            self.state = TrackingState::Lost;
+            self.stats.lost_frames += 1;
+            self.lost_since += 1;
+            if self.lost_since >= self.config.tracking.reinitialise_after_lost {
+                self.reinitialise(prepared, index, timestamp);
+                return Ok(self.finish_outcome(outcome, start, true));
+            }
+            outcome.state = TrackingState::Lost;
+            outcome.seconds = start.elapsed().as_secs_f64();
+            return Ok(outcome);
+        };
+        self.lost_since = 0;
+        self.state = TrackingState::Tracking;
+        if tracking {
+            self.velocity = self.last_keyframe_from_camera.inverse() * keyframe_from_camera;
+        } else {
+            self.velocity = Pose::identity();
+        }
+        self.reference = Some(reference);
+        self.last_keyframe_from_camera = keyframe_from_camera;
+        self.record(index, timestamp, reference, keyframe_from_camera);
+
+        let kf = &self.config.keyframes;
+        let moved = keyframe_from_camera.translation.vector.norm() > kf.max_translation_m
+            || rotation_angle(&keyframe_from_camera).to_degrees() > kf.max_rotation_deg
+            || icp.overlap < kf.min_overlap
+            || outcome.relocalised;
+        if moved {
+            let world_from_camera = self.graph.nodes[reference] * keyframe_from_camera;
+            let id = self.add_keyframe(prepared, world_from_camera);
+            let information = self.information(&icp);
+            self.graph.add_edge(Edge {
+                from: reference,
+                to: id,
+                measurement: keyframe_from_camera,
+                information,
+                huber: None,
+            })?;
+            self.frames.last_mut().expect("recorded above").keyframe = id;
+            self.frames.last_mut().expect("recorded above").keyframe_from_camera = Pose::identity();
+            outcome.loop_closures = self.close_loops(id, reference)?;
+            return Ok(self.finish_outcome(outcome, start, true));
+        }
+        Ok(self.finish_outcome(outcome, start, false))
+    }
+
+    fn finish_outcome(&self, mut outcome: FrameOutcome, start: Instant, keyframe: bool) -> FrameOutcome {
+        let last = self.frames.last().expect("a tracked frame was recorded");
+        outcome.state = TrackingState::Tracking;
+        outcome.keyframe = keyframe;
+        outcome.world_from_camera = Some(self.graph.nodes[last.keyframe] * last.keyframe_from_camera);
+        outcome.seconds = start.elapsed().as_secs_f64();
+        outcome
+    }
+
+    fn record(&mut self, index: usize, timestamp: f64, keyframe: usize, keyframe_from_camera: Pose) {
+        self.frames.push(FramePose { index, timestamp, keyframe, keyframe_from_camera });
+    }
+
+    /// Information of an ICP edge: its Gauss–Newton matrix over the residual variance, scaled to the effective
+    /// number of independent points, and moved from ICP's left perturbation `Z ← exp(δ) Z` to the pose graph's
+    /// error `e = Ad(Z⁻¹) δ`.
+    fn information(&self, icp: &IcpResult) -> Matrix6<f64> {
+        let sigma = (icp.rmse_m as f64).max(0.003);
+        let scale = self.config.tracking.effective_points / icp.correspondences.max(1) as f64 / (sigma * sigma);
+        let ad = adjoint(&icp.reference_from_current);
+        let info = ad.transpose() * icp.hessian * ad * scale;
+        // Guard the solver against a degenerate scene (a single plane leaves directions unconstrained).
+        info + Matrix6::identity() * 1e-3 * info.trace().max(1.0) / 6.0
+    }
+
+    fn add_keyframe(&mut self, prepared: Prepared, world_from_camera: Pose) -> usize {
+        let camera = self.tracking_camera();
+        let features = prepared.features;
+        let points = lift_features(&features, &prepared.frame, &camera, &self.config.pyramid);
+        let id = self.graph.add_node(world_from_camera);
+        let bow = self.vocabulary.as_ref().map(|v| v.transform(&features.descriptors));
+        self.keyframes.push(Keyframe { id, frame: prepared.frame, features, points, bow });
+        self.pyramids.insert(id, prepared.pyramid);
+        self.reference = Some(id);
+        self.state = TrackingState::Tracking;
+        self.last_keyframe_from_camera = Pose::identity();
+        self.stats.keyframes += 1;
+        if self.vocabulary.is_none() && self.keyframes.len() >= self.config.place.train_after_keyframes {
+            let documents: Vec<_> = self.keyframes.iter().map(|k| k.features.descriptors.clone()).collect();
+            if let Some(vocabulary) = Vocabulary::train(&documents, &self.config.place) {
+                for k in &mut self.keyframes {
+                    k.bow = Some(vocabulary.transform(&k.features.descriptors));
+                }
+                self.vocabulary = Some(vocabulary);
+            }
+        }
+        id
+    }
+
+    fn reinitialise(&mut self, prepared: Prepared, index: usize, timestamp: f64) {
+        let last = self.frames.last().map(|f| (f.keyframe, f.keyframe_from_camera));
+        let (anchor, anchor_from_camera) = last.unwrap_or((0, Pose::identity()));
+        let world_from_camera = self.graph.nodes[anchor] * anchor_from_camera;
+        let id = self.add_keyframe(prepared, world_from_camera);
+        // A weak edge (1 m, ~60° standard deviations) keeps the graph connected without pretending to know the motion.
+        let information = Matrix6::from_diagonal(&nalgebra::Vector6::new(1.0, 1.0, 1.0, 1.0, 1.0, 1.0));
+        self.graph
+            .add_edge(Edge { from: anchor, to: id, measurement: anchor_from_camera, information, huber: None })
+            .expect("nodes exist and the information is positive definite");
+        self.record(index, timestamp, id, Pose::identity());
+        self.velocity = Pose::identity();
+        self.lost_since = 0;
+        self.stats.reinitialisations += 1;
+    }
+
+    /// Current-frame features matched to a keyframe's 3-D points, as RANSAC pairs `(current point, keyframe point)`.
+    fn correspondences(
+        &self,
+        keyframe: &Keyframe,
+        current: &Features,
+        current_points: &[Option<Point3<f64>>],
+        matches: &[Match],
+    ) -> (Vec<Point3<f64>>, Vec<Point3<f64>>) {
+        let _ = current;
+        matches.iter().filter_map(|m| Some((current_points[m.train]?, keyframe.points[m.query]?))).unzip()
+    }
+
+    /// RANSAC `keyframe_from_camera` from features; guided by `prior` when there is one.
+    fn feature_pose(
+        &self,
+        keyframe: &Keyframe,
+        prepared: &Prepared,
+        prior: Option<&Pose>,
+        min_inliers: usize,
+    ) -> Option<RansacFit> {
+        let features = &prepared.features;
+        let camera = self.tracking_camera();
+        let mut matches = prior.map_or_else(Vec::new, |keyframe_from_camera| {
+            let camera_from_keyframe = keyframe_from_camera.inverse();
+            match_by_projection(
+                &keyframe.features,
+                &keyframe.points,
+                features,
+                &camera_from_keyframe,
+                &camera,
+                &self.config.matching,
+            )
+        });
+        if matches.len() < self.config.tracking.min_guided_matches {
+            matches = match_mutual(&keyframe.features, features, &self.config.matching);
+        }
+        let points = lift_features(features, &prepared.frame, &camera, &self.config.pyramid);
+        let (source, target) = self.correspondences(keyframe, features, &points, &matches);
+        let config = RansacConfig { min_inliers, ..self.config.ransac.clone() };
+        ransac_rigid(&source, &target, &config)
+    }
+
+    fn plausible(&self, from: &Pose, to: &Pose) -> bool {
+        let step = from.inverse() * to;
+        step.translation.vector.norm() <= self.config.tracking.max_frame_translation_m
+            && rotation_angle(&step).to_degrees() <= self.config.tracking.max_frame_rotation_deg
+    }
+
+    /// Aligns the frame to the reference keyframe: RANSAC initial pose where features allow, else the
+    /// constant-velocity prediction; the dense result is checked for overlap and plausible motion.
+    fn track_against(&mut self, reference: usize, prepared: &Prepared) -> Option<(usize, Pose, IcpResult)> {
+        let predicted = self.last_keyframe_from_camera * self.velocity;
+        let keyframe = &self.keyframes[reference];
+        let fit = self.feature_pose(keyframe, prepared, Some(&predicted), self.config.ransac.min_inliers);
+        let reference_pyramid = self.pyramids.get(keyframe, &self.config.pyramid);
+        let mut initials = Vec::with_capacity(2);
+        if let Some(fit) = &fit {
+            initials.push(fit.target_from_source);
+        }
+        initials.push(predicted);
+        let mut best: Option<IcpResult> = None;
+        for initial in initials {
+            let icp = align(&reference_pyramid, &prepared.pyramid, &initial, &self.config.icp);
+            if icp.success && self.plausible(&self.last_keyframe_from_camera, &icp.reference_from_current) {
+                // The first plausible success is taken: the prediction is only the fallback.
+                best = Some(icp);
+                break;
+            }
+        }
+        if fit.is_some() && best.is_some() {
+            self.stats.ransac_initialised += 1;
+        }
+        best.map(|icp| (reference, icp.reference_from_current, icp))
+    }
+
+    /// Tries the keyframes that look most like the frame, by appearance when a vocabulary exists.
+    fn relocalise(&mut self, prepared: &Prepared) -> Option<(usize, Pose, IcpResult)> {
+        let features = &prepared.features;
+        let mut candidates: Vec<(usize, f32)> = match &self.vocabulary {
+            Some(v) => {
+                let bow = v.transform(&features.descriptors);
+                self.keyframes.iter().map(|k| (k.id, k.bow.as_ref().map_or(0.0, |b| b.score(&bow)))).collect()
+            }
+            None => self.keyframes.iter().rev().map(|k| (k.id, 0.0)).collect(),
+        };
+        candidates.sort_by(|a, b| b.1.total_cmp(&a.1));
+        candidates.truncate(self.config.tracking.relocalisation_candidates);
+        for (id, _) in candidates {
+            let keyframe = &self.keyframes[id];
+            let Some(fit) = self.feature_pose(keyframe, prepared, None, self.config.loops.min_inliers) else {
+                continue;
+            };
+            let pyramid = self.pyramids.get(keyframe, &self.config.pyramid);
+            let icp = align(&pyramid, &prepared.pyramid, &fit.target_from_source, &self.config.icp);
+            if icp.success && self.plausible(&fit.target_from_source, &icp.reference_from_current) {
+                return Some((id, icp.reference_from_current, icp));
+            }
+        }
+        None
+    }
+
+    /// Verifies candidates for the new keyframe `id` and adds their edges; optimises when any was found.
+    fn close_loops(&mut self, id: usize, parent: usize) -> Result<usize, SlamError> {
+        if !self.config.loops.enabled {
+            return Ok(0);
+        }
+        let config = self.config.loops.clone();
+        let here = self.graph.nodes[id];
+        let mut nearby: Vec<(usize, f64)> = (0..id)
+            .filter(|&j| j != parent)
+            .filter_map(|j| {
+                let relative = self.graph.nodes[j].inverse() * here;
+                let distance = relative.translation.vector.norm();
+                let angle = rotation_angle(&relative).to_degrees();
+                (distance <= config.max_distance_m && angle <= config.max_angle_deg).then_some((j, distance))
+            })
+            .collect();
+        nearby.sort_by(|a, b| a.1.total_cmp(&b.1));
+        let mut candidates: Vec<usize> = nearby.iter().take(config.max_nearby).map(|c| c.0).collect();
+        if let (Some(bow), true) = (&self.keyframes[id].bow, id > config.min_keyframe_gap) {
+            let reference_score = self.keyframes[parent].bow.as_ref().map_or(0.0, |b| b.score(bow));
+            let mut scored: Vec<(usize, f32)> = self.keyframes[..id - config.min_keyframe_gap]
+                .iter()
+                .filter_map(|k| Some((k.id, k.bow.as_ref()?.score(bow))))
+                .filter(|&(_, s)| s >= config.min_relative_score * reference_score)
+                .collect();
+            scored.sort_by(|a, b| b.1.total_cmp(&a.1));
+            candidates.extend(scored.iter().take(config.appearance_candidates).map(|c| c.0));
+        }
+        candidates.sort_unstable();
+        candidates.dedup();
+
+        let current = &self.keyframes[id];
+        let prepared = Prepared {
+            frame: current.frame.clone(),
+            pyramid: self.pyramids.get(current, &self.config.pyramid),
+            features: current.features.clone(),
+        };
+        let mut loops = 0;
+        for j in candidates {
+            let candidate = &self.keyframes[j];
+            let Some(fit) = self.feature_pose(candidate, &prepared, None, config.min_inliers) else { continue };
+            let pyramid = self.pyramids.get(candidate, &self.config.pyramid);
+            let icp = align(&pyramid, &prepared.pyramid, &fit.target_from_source, &self.config.icp);
+            if !icp.success || icp.overlap < config.min_overlap {
+                continue;
+            }
+            // Dense and feature estimates must agree: a wrong closure rarely passes both the same way.
+            let disagreement = fit.target_from_source.inverse() * icp.reference_from_current;
+            if disagreement.translation.vector.norm() > 0.05 || rotation_angle(&disagreement).to_degrees() > 3.0 {
+                continue;
+            }
+            let information = self.information(&icp);
+            self.graph.add_edge(Edge {
+                from: j,
+                to: id,
+                measurement: icp.reference_from_current,
+                information,
+                huber: Some(config.huber),
+            })?;
+            if id - j >= config.min_keyframe_gap {
+                self.stats.loop_closures += 1;
+                loops += 1;
+            } else {
+                self.stats.local_edges += 1;
+            }
+        }
+        if loops > 0 {
+            self.optimise()?;
+        }
+        Ok(loops)
+    }
+}
