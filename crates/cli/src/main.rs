@@ -24,6 +24,8 @@ enum Command {
     EvalTraj(commands::eval_traj::Args),
     /// Segmentation scores of predicted label PNGs against ground-truth label PNGs matched by file name.
     EvalSeg(commands::eval_seg::Args),
+    /// RGB-D SLAM over a dataset folder: TUM trajectory out, ATE/RPE printed when the dataset has ground truth.
+    Slam(commands::slam::Args),
     /// Dense-CRF mean-field inference on one image (pydensecrf conventions: unary (L, H, W) = −log p, labels (H, W)).
     Crf(commands::crf::Args),
     /// Render a synthetic indoor sequence (TUM folder with material labels), or MINC-style training patches.
@@ -49,6 +51,7 @@ fn main() -> ExitCode {
         Command::EvalSeg(args) => commands::eval_seg::run(&args),
         Command::Synth(args) => commands::synth::run(&args),
         Command::Crf(args) => commands::crf::run(&args),
+        Command::Slam(args) => commands::slam::run(&args),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

@@ -6,7 +6,7 @@ use std::path::{Path, PathBuf};
 use serde::{Deserialize, Serialize};
 
 use matfusion_core::material::NUM_MATERIALS;
-use matfusion_core::{Error, Image, PinholeCamera, Pose, Result, StampedPose};
+use matfusion_core::{DepthImage, Error, Image, PinholeCamera, Pose, Result, RgbdFrame, StampedPose};
 use matfusion_io::atomic::write_atomic;
 use matfusion_io::camera_file::{CameraFile, Preset as CameraPreset};
 use matfusion_io::images::{write_png_u16, write_png_u8};
@@ -197,6 +197,19 @@ impl<'a> Sequence<'a> {
             labels: view.labels.clone(),
             view,
         }
+    }
+}
+
+impl Sequence<'_> {
+    /// Renders frame `index` as the RGB-D frame a reader of the written folder would return (ground truth and
+    /// labels attached), for code that consumes frames directly.
+    pub fn rgbd_frame(&self, index: usize) -> Result<RgbdFrame> {
+        let f = self.render(index);
+        let mut frame =
+            RgbdFrame::new(index, f.timestamp, f.colour, DepthImage::new(f.depth, DEPTH_SCALE)?, self.camera)?;
+        frame.ground_truth = Some(f.world_from_camera);
+        frame.labels = Some(f.labels);
+        Ok(frame)
     }
 }
 

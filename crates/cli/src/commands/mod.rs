@@ -4,4 +4,17 @@ pub mod crf;
 pub mod eval_seg;
 pub mod eval_traj;
 pub mod info;
+pub mod slam;
 pub mod synth;
+
+use indicatif::{ProgressBar, ProgressStyle};
+
+/// A progress bar on stderr for `total` steps of `what` (hidden when stderr is not a terminal).
+pub fn progress_bar(total: usize, what: &str) -> ProgressBar {
+    let bar = ProgressBar::new(total as u64);
+    bar.set_style(
+        ProgressStyle::with_template(&format!("{{spinner}} {what} {{bar:40}} {{pos}}/{{len}} {{per_sec}} eta {{eta}}"))
+            .unwrap_or_else(|_| ProgressStyle::default_bar()),
+    );
+    bar
+}

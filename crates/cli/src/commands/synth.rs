@@ -2,8 +2,8 @@
 
 use std::path::PathBuf;
 
+use super::progress_bar;
 use anyhow::{bail, Context, Result};
-use indicatif::{ProgressBar, ProgressStyle};
 use matfusion_core::material::NUM_MATERIALS;
 use matfusion_core::Material;
 use matfusion_synth::patches::{write_patches, PatchConfig};
@@ -90,15 +90,6 @@ fn config_from(args: &Args) -> Result<SynthConfig> {
     config.depth_noise.enabled = !args.clean_depth;
     config.validate()?;
     Ok(config)
-}
-
-fn progress_bar(total: usize, what: &str) -> ProgressBar {
-    let bar = ProgressBar::new(total as u64);
-    bar.set_style(
-        ProgressStyle::with_template(&format!("{{spinner}} {what} {{bar:40}} {{pos}}/{{len}} {{per_sec}} eta {{eta}}"))
-            .unwrap_or_else(|_| ProgressStyle::default_bar()),
-    );
-    bar
 }
 
 /// Renders and writes.

@@ -1,0 +1,88 @@
+//! SLAM on the real head of TUM fr1/rpy (240 frames, fast rotations, Kinect v1 with rolling shutter).
+
+mod common;
+
+use matfusion_core::{DepthImage, Image, RgbdFrame};
+use matfusion_io::{open_dataset, Dataset, DatasetConfig};
+use matfusion_slam::{run_sequence, Slam, SlamConfig, SlamError, TrackingState};
+
+fn open() -> Option<Box<dyn Dataset>> {
+    let dir = common::shared_data("tum_fr1_rpy_head")?;
+    Some(open_dataset(&dir, &DatasetConfig::default()).expect("the shared TUM folder opens"))
+}
+
+/// Measured 1.92 cm with the defaults (Open3D's colour odometry: 6.4 cm on the same frames; a camera that never
+/// moves: 5.0 cm). The bound leaves room for platform differences, not for a regression to odometry-level drift.
+const ATE_BOUND_M: f64 = 0.028;
+
+#[test]
+fn fr1_rpy_head_is_tracked_within_the_ate_bound() {
+    let Some(dataset) = open() else { return };
+    let ground_truth = dataset.header().ground_truth.clone().expect("fr1/rpy has ground truth");
+    let mut slam = Slam::new(SlamConfig::default(), dataset.header().camera).unwrap();
+    let report = run_sequence(&mut slam, dataset.len(), |i| dataset.frame(i), |_| {}).unwrap();
+    assert_eq!(report.trajectory.len(), 240, "every frame tracked: {:?}", report.stats);
+    assert_eq!(report.stats.lost_frames, 0);
+    assert!(report.stats.loop_closures > 0, "fr1/rpy revisits its views: {:?}", report.stats);
+    let ate = common::ate_m(&ground_truth, &report.trajectory);
+    assert!(ate < ATE_BOUND_M, "ATE {ate:.4} m ≥ {ATE_BOUND_M} m ({:?})", report.stats);
+}
+
+/// Frames 100–104 lose their depth, 105–109 are black with a flat wall as depth (nothing to align to): tracking
+/// must skip the first, report the second as lost, and relocalise on the real frames after.
+#[test]
+fn black_and_depthless_frames_are_lost_then_relocalised() {
+    let Some(dataset) = open() else { return };
+    let ground_truth = dataset.header().ground_truth.clone().unwrap();
+    let read = |i: usize| -> Result<RgbdFrame, matfusion_core::Error> {
+        let mut frame = dataset.frame(i)?;
+        let (w, h) = (frame.colour.width(), frame.colour.height());
+        if (100..105).contains(&i) {
+            frame.depth = DepthImage::new(Image::filled(w, h, 1, 0u16), frame.depth.scale)?;
+        } else if (105..110).contains(&i) {
+            frame.colour = Image::filled(w, h, 3, 0u8);
+            frame.depth = DepthImage::new(Image::filled(w, h, 1, 5000u16), frame.depth.scale)?;
+        }
+        Ok(frame)
+    };
+    let mut slam = Slam::new(SlamConfig::default(), dataset.header().camera).unwrap();
+    let mut states = Vec::new();
+    let report = run_sequence(&mut slam, dataset.len(), read, |o| states.push((o.index, o.state))).unwrap();
+    let s = &report.stats;
+    assert_eq!(s.skipped_frames, 5, "{s:?}");
+    assert!(s.lost_frames >= 5, "{s:?}");
+    assert!(s.relocalisations >= 1, "{s:?}");
+    assert!(states[100..105].iter().all(|&(_, st)| st == TrackingState::SkippedNoDepth));
+    assert!(states[105..110].iter().all(|&(_, st)| st == TrackingState::Lost));
+    let tracked_after = states[110..].iter().filter(|&&(_, st)| st == TrackingState::Tracking).count();
+    assert!(tracked_after >= 125, "{tracked_after} of 130 frames after the gap tracked");
+    // The relocalised trajectory is still one map.
+    let ate = common::ate_m(&ground_truth, &report.trajectory);
+    assert!(ate < 2.0 * ATE_BOUND_M, "ATE {ate:.4} m after relocalisation");
+}
+
+#[test]
+fn a_frame_of_the_wrong_size_is_an_error_naming_it() {
+    let Some(dataset) = open() else { return };
+    let mut slam = Slam::new(SlamConfig::default(), dataset.header().camera).unwrap();
+    let frame = dataset.frame(0).unwrap();
+    let small = RgbdFrame {
+        colour: Image::filled(320, 240, 3, 0u8),
+        depth: DepthImage::new(Image::filled(320, 240, 1, 0u16), 5000.0).unwrap(),
+        index: 7,
+        ..frame
+    };
+    match slam.track(small) {
+        Err(SlamError::Frame { index: 7, reason }) => assert!(reason.contains("320"), "{reason}"),
+        other => panic!("expected a frame error, got {other:?}"),
+    }
+    // A read failure stops the run with the frame's index.
+    let err = run_sequence(
+        &mut slam,
+        5,
+        |i| if i < 3 { dataset.frame(i) } else { Err(matfusion_core::Error::Invalid("truncated".into())) },
+        |_| {},
+    )
+    .unwrap_err();
+    assert!(matches!(err, SlamError::Input { index: 3, .. }), "{err}");
+}
