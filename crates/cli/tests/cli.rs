@@ -35,7 +35,7 @@ fn assert_one_line_error(out: &Output, needle: &str) {
 
 #[test]
 fn every_command_has_help() {
-    for command in ["info", "eval-traj", "eval-seg"] {
+    for command in ["info", "eval-traj", "eval-seg", "slam", "synth", "crf"] {
         let out = matfusion(&[command, "--help"]);
         assert!(out.status.success());
         assert!(String::from_utf8_lossy(&out.stdout).contains("Usage: matfusion"));
@@ -313,4 +313,59 @@ fn crf_smooths_noisy_unaries_and_refuses_bad_input() {
     write_f32_npy(&zero, vec![0, h, w], vec![]);
     assert_one_line_error(&run(args(&zero)), "zero labels");
     assert!(!out.exists(), "no output on failure");
+}
+
+#[test]
+fn slam_writes_a_trajectory_and_reports_its_error() {
+    let Some(dir) = shared("tum_fr1_rpy_head") else { return };
+    let tmp = tempfile::tempdir().unwrap();
+    let out_path = tmp.path().join("traj.txt");
+    let out = matfusion(&["slam", dir.to_str().unwrap(), "--out", out_path.to_str().unwrap(), "--max-frames", "40"]);
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    assert_eq!(value(&stdout, "frames"), "40");
+    assert_eq!(value(&stdout, "lost_frames"), "0");
+    for key in ["keyframes", "loop_closures", "ms_per_frame", "fps", "rpe_rot_rmse_deg"] {
+        value(&stdout, key);
+    }
+    let ate: f64 = value(&stdout, "ate_rmse_m").parse().unwrap();
+    assert!(ate < 0.03, "ATE {ate} over 40 frames");
+    // The written file is what eval-traj reads, with the same ATE.
+    let lines = std::fs::read_to_string(&out_path).unwrap().lines().filter(|l| !l.starts_with('#')).count();
+    assert_eq!(lines, 40);
+    let gt = dir.join("groundtruth.txt");
+    let eval = matfusion(&["eval-traj", gt.to_str().unwrap(), out_path.to_str().unwrap()]);
+    let again: f64 = value(&String::from_utf8_lossy(&eval.stdout), "ate_rmse_m").parse().unwrap();
+    assert!((again - ate).abs() < 1e-5, "{again} vs {ate}");
+}
+
+#[test]
+fn slam_bad_input() {
+    let tmp = tempfile::tempdir().unwrap();
+    let out_path = tmp.path().join("traj.txt");
+    let out = matfusion(&["slam", "/no/such/folder", "--out", out_path.to_str().unwrap()]);
+    assert_one_line_error(&out, "/no/such/folder");
+    let Some(dir) = shared("tum_fr1_rpy_head") else { return };
+    let config = tmp.path().join("slam.toml");
+    std::fs::write(&config, "[icp]\nhuber_m = \"big\"\n").unwrap();
+    let out = matfusion(&[
+        "slam",
+        dir.to_str().unwrap(),
+        "--out",
+        out_path.to_str().unwrap(),
+        "--config",
+        config.to_str().unwrap(),
+    ]);
+    assert_one_line_error(&out, "slam.toml");
+    std::fs::write(&config, "[pyramid]\nmin_depth_m = 3.0\nmax_depth_m = 1.0\n").unwrap();
+    let out = matfusion(&[
+        "slam",
+        dir.to_str().unwrap(),
+        "--out",
+        out_path.to_str().unwrap(),
+        "--config",
+        config.to_str().unwrap(),
+    ]);
+    assert_one_line_error(&out, "depth range");
+    assert!(!out_path.exists(), "nothing written on failure");
 }

@@ -244,13 +244,30 @@ fn linearise(reference: &Level, current: &Level, pose: &Pose, p: &LevelParams) -
         .reduce(|| Normal::ZERO, Normal::merge)
 }
 
+/// The damped Gauss–Newton update of one linearisation: a small ridge keeps directions the view does not constrain
+/// (a single plane leaves three) where they are instead of failing. `None` with too few correspondences.
+fn gauss_newton_step(normal: &Normal) -> Option<Vector6<f64>> {
+    if normal.correspondences < 6 {
+        return None;
+    }
+    let mut h = Normal::matrix(&normal.h);
+    let ridge = 1e-6 * h.trace().max(f64::MIN_POSITIVE) / 6.0;
+    for i in 0..6 {
+        h[(i, i)] += ridge;
+    }
+    let delta = -h.cholesky()?.solve(&Vector6::from_column_slice(&normal.b));
+    delta.iter().all(|v| v.is_finite()).then_some(delta)
+}
+
 /// Aligns `current` to `reference`, starting from `initial` (`reference_from_current`).
 pub fn align(reference: &FramePyramid, current: &FramePyramid, initial: &Pose, config: &IcpConfig) -> IcpResult {
     let levels = reference.levels.len().min(current.levels.len()).min(config.iterations.len());
     let mut pose = *initial;
     let min_normal_cos = config.max_normal_angle_deg.to_radians().cos();
     let mut finest = Normal::ZERO;
-    let mut solvable = levels > 0;
+    // A coarse level that cannot be solved (too few points, a degenerate view) hands its pose on to the next finer
+    // level unchanged; only the finest level decides success.
+    let mut solvable = false;
     for level in (0..levels).rev() {
         let params = LevelParams {
             stride: if level == 0 { config.finest_stride.max(1) } else { 1 },
@@ -260,33 +277,25 @@ pub fn align(reference: &FramePyramid, current: &FramePyramid, initial: &Pose, c
             huber: config.huber_m * (1 << level) as f32,
         };
         let (r, c) = (&reference.levels[level], &current.levels[level]);
+        solvable = true;
         for _ in 0..config.iterations[level] {
             let normal = linearise(r, c, &pose, &params);
             if level == 0 {
                 // The statistics of the last linearisation stand for the result (one update away from it).
                 finest = normal;
             }
-            if normal.correspondences < 6 {
-                solvable = false;
-                break;
+            match gauss_newton_step(&normal) {
+                Some(delta) => {
+                    pose = se3_exp(&delta) * pose;
+                    if delta.norm() < config.convergence {
+                        break;
+                    }
+                }
+                None => {
+                    solvable = false;
+                    break;
+                }
             }
-            let h = Normal::matrix(&normal.h);
-            let Some(cholesky) = h.cholesky() else {
-                solvable = false;
-                break;
-            };
-            let delta: Vector6<f64> = -cholesky.solve(&Vector6::from_column_slice(&normal.b));
-            if !delta.iter().all(|v| v.is_finite()) {
-                solvable = false;
-                break;
-            }
-            pose = se3_exp(&delta) * pose;
-            if delta.norm() < config.convergence {
-                break;
-            }
-        }
-        if !solvable {
-            break;
         }
     }
     let stride = config.finest_stride.max(1);

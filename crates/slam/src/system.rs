@@ -318,6 +318,11 @@ impl Slam {
         &self.keyframes
     }
 
+    /// The pose graph over the keyframes (node `k` is keyframe `k`).
+    pub fn pose_graph(&self) -> &PoseGraph {
+        &self.graph
+    }
+
     /// `world_from_keyframe` of keyframe `id`, as optimised so far.
     pub fn keyframe_pose(&self, id: usize) -> Pose {
         self.graph.nodes[id]

@@ -32,8 +32,11 @@ pub struct Args {
 /// Reads a SLAM configuration file.
 pub fn read_config(path: &Path) -> Result<SlamConfig> {
     let text = std::fs::read_to_string(path).with_context(|| format!("{}: cannot read", path.display()))?;
-    let config: SlamConfig =
-        toml::from_str(&text).with_context(|| format!("{}: not a SLAM configuration", path.display()))?;
+    let config: SlamConfig = toml::from_str(&text).map_err(|e| {
+        // toml's Display is a multi-line snippet; errors here are one line naming file and line.
+        let line = e.span().map_or(0, |s| text[..s.start.min(text.len())].lines().count().max(1));
+        anyhow::anyhow!("{}:{line}: not a SLAM configuration: {}", path.display(), e.message())
+    })?;
     config.validate().with_context(|| path.display().to_string())?;
     Ok(config)
 }
