@@ -2,7 +2,7 @@
 //! bench venv exists), synthetic loops with and without loop closure, and the pose-graph solve time at 1000
 //! keyframes. Run: `cargo bench -p matfusion-slam --bench slam` (prints `key: value` lines).
 //! `SLAM_BENCH=tum,synth,graph` picks parts; `SLAM_BENCH_PEER=0` skips Open3D; `SLAM_BENCH_FRAMES=600` sets the
-//! synthetic length.
+//! synthetic length, `SLAM_BENCH_SEEDS=31,32` the synthetic rooms.
 
 use std::path::{Path, PathBuf};
 use std::process::Command;
@@ -119,8 +119,14 @@ fn tum() {
 fn synth() {
     let frames: usize = std::env::var("SLAM_BENCH_FRAMES").ok().and_then(|v| v.parse().ok()).unwrap_or(600);
     let library = TextureLibrary::load(&TextureSearch::default());
-    for preset in [Preset::Office, Preset::Corridor] {
-        let mut config = SynthConfig { preset, seed: 31, frames, ..Default::default() };
+    let seeds: Vec<u64> = std::env::var("SLAM_BENCH_SEEDS")
+        .ok()
+        .map(|v| v.split(',').filter_map(|s| s.parse().ok()).collect())
+        .unwrap_or_else(|| vec![31, 32]);
+    for (preset, seed) in
+        [Preset::Office, Preset::Corridor].into_iter().flat_map(|p| seeds.iter().map(move |&s| (p, s)))
+    {
+        let mut config = SynthConfig { preset, seed, frames, ..Default::default() };
         config.path.kind = PathKind::Loop;
         let sequence = Sequence::new(&config, &library).expect("scene");
         let start = Instant::now();
@@ -134,7 +140,7 @@ fn synth() {
                 })
                 .collect(),
         );
-        let name = preset.name();
+        let name = format!("{}_seed{seed}", preset.name());
         println!("synth_{name}_render_s: {:.1}", start.elapsed().as_secs_f64());
         for (suffix, loops) in [("loops", true), ("no_loops", false)] {
             let mut slam_config = SlamConfig::default();

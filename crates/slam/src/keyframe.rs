@@ -41,6 +41,9 @@ pub struct Keyframe {
     pub points: Vec<Option<Point3<f64>>>,
     /// Appearance vector, once a vocabulary exists.
     pub bow: Option<BowVector>,
+    /// How much motion lies between the first keyframe and this one along the tracking chain, as metres travelled
+    /// plus 1 m per 100° turned (drift grows with both); loop-closure gates open with it.
+    pub motion: f64,
 }
 
 impl Keyframe {

@@ -45,6 +45,17 @@ pub struct LoopConfig {
     pub min_overlap: f32,
     /// Huber threshold of loop edges on the Mahalanobis distance (robust against a wrong closure).
     pub huber: f64,
+    /// Consistency gate: a closure may move the new keyframe relative to the candidate, against the current graph,
+    /// by at most `gate_m + gate_m_per_motion × motion` metres and `gate_deg + gate_deg_per_motion × motion`
+    /// degrees, where `motion` is the chain's motion between them (see `Keyframe::motion`). Corridors and offices
+    /// repeat doors and textures; an aliased closure a door away fails this gate.
+    pub gate_m: f64,
+    /// See `gate_m`.
+    pub gate_m_per_motion: f64,
+    /// See `gate_m`.
+    pub gate_deg: f64,
+    /// See `gate_m`.
+    pub gate_deg_per_motion: f64,
 }
 
 impl Default for LoopConfig {
@@ -60,6 +71,10 @@ impl Default for LoopConfig {
             min_inliers: 25,
             min_overlap: 0.3,
             huber: 3.0,
+            gate_m: 0.05,
+            gate_m_per_motion: 0.05,
+            gate_deg: 2.0,
+            gate_deg_per_motion: 1.0,
         }
     }
 }
@@ -239,6 +254,14 @@ pub struct SlamStats {
     pub ransac_initialised: usize,
 }
 
+/// Motion credited to a reinitialisation after long loss, in the units of [`Keyframe::motion`].
+const UNKNOWN_MOTION: f64 = 1000.0;
+
+/// Motion of one step in the units of [`Keyframe::motion`]: metres plus 1 m per 100° of rotation.
+fn motion_of(step: &Pose) -> f64 {
+    step.translation.vector.norm() + rotation_angle(step).to_degrees() / 100.0
+}
+
 /// Frame data prepared for tracking.
 struct Prepared {
     frame: Arc<RgbdFrame>,
@@ -415,7 +438,7 @@ impl Slam {
 
         let Some(reference) = self.reference.filter(|_| !self.keyframes.is_empty()) else {
             // The first usable frame founds the map.
-            let id = self.add_keyframe(prepared, Pose::identity());
+            let id = self.add_keyframe(prepared, Pose::identity(), 0.0);
             self.record(index, timestamp, id, Pose::identity());
             return Ok(self.finish_outcome(outcome, start, true));
         };
@@ -459,7 +482,8 @@ impl Slam {
             || outcome.relocalised;
         if moved {
             let world_from_camera = self.graph.nodes[reference] * keyframe_from_camera;
-            let id = self.add_keyframe(prepared, world_from_camera);
+            let motion = self.keyframes[reference].motion + motion_of(&keyframe_from_camera);
+            let id = self.add_keyframe(prepared, world_from_camera, motion);
             let information = self.information(&icp);
             self.graph.add_edge(Edge {
                 from: reference,
@@ -501,13 +525,13 @@ impl Slam {
         info + Matrix6::identity() * 1e-3 * info.trace().max(1.0) / 6.0
     }
 
-    fn add_keyframe(&mut self, prepared: Prepared, world_from_camera: Pose) -> usize {
+    fn add_keyframe(&mut self, prepared: Prepared, world_from_camera: Pose, motion: f64) -> usize {
         let camera = self.tracking_camera();
         let features = prepared.features;
         let points = lift_features(&features, &prepared.frame, &camera, &self.config.pyramid);
         let id = self.graph.add_node(world_from_camera);
         let bow = self.vocabulary.as_ref().map(|v| v.transform(&features.descriptors));
-        self.keyframes.push(Keyframe { id, frame: prepared.frame, features, points, bow });
+        self.keyframes.push(Keyframe { id, frame: prepared.frame, features, points, bow, motion });
         self.pyramids.insert(id, prepared.pyramid);
         self.reference = Some(id);
         self.state = TrackingState::Tracking;
@@ -529,7 +553,9 @@ impl Slam {
         let last = self.frames.last().map(|f| (f.keyframe, f.keyframe_from_camera));
         let (anchor, anchor_from_camera) = last.unwrap_or((0, Pose::identity()));
         let world_from_camera = self.graph.nodes[anchor] * anchor_from_camera;
-        let id = self.add_keyframe(prepared, world_from_camera);
+        // The motion while lost is unknown: open the loop gates for closures across the gap.
+        let motion = self.keyframes[anchor].motion + UNKNOWN_MOTION;
+        let id = self.add_keyframe(prepared, world_from_camera, motion);
         // A weak edge (1 m, ~60° standard deviations) keeps the graph connected without pretending to know the motion.
         let information = Matrix6::from_diagonal(&nalgebra::Vector6::new(1.0, 1.0, 1.0, 1.0, 1.0, 1.0));
         self.graph
@@ -691,6 +717,15 @@ impl Slam {
             // Dense and feature estimates must agree: a wrong closure rarely passes both the same way.
             let disagreement = fit.target_from_source.inverse() * icp.reference_from_current;
             if disagreement.translation.vector.norm() > 0.05 || rotation_angle(&disagreement).to_degrees() > 3.0 {
+                continue;
+            }
+            // … and the closure must be within the drift the chain between them can have accumulated.
+            let motion = (self.keyframes[id].motion - self.keyframes[j].motion).abs();
+            let estimated = self.graph.nodes[j].inverse() * self.graph.nodes[id];
+            let correction = estimated.inverse() * icp.reference_from_current;
+            if correction.translation.vector.norm() > config.gate_m + config.gate_m_per_motion * motion
+                || rotation_angle(&correction).to_degrees() > config.gate_deg + config.gate_deg_per_motion * motion
+            {
                 continue;
             }
             let information = self.information(&icp);

@@ -56,6 +56,13 @@ pub fn run(args: &Args) -> Result<()> {
     let bar = progress_bar(frames, "tracking");
     let report = run_sequence(&mut slam, frames, |i| dataset.frame(i), |_| bar.inc(1))?;
     bar.finish_and_clear();
+    if report.trajectory.is_empty() {
+        anyhow::bail!(
+            "{}: no frame could be tracked ({} skipped without depth)",
+            args.dataset.display(),
+            report.stats.skipped_frames
+        );
+    }
     let poses: Vec<StampedPose> = report
         .trajectory
         .iter()
