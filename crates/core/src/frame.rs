@@ -163,9 +163,12 @@ impl UndistortMap {
                 let (x0, y0) =
                     ((u.floor() as u32).min(w.saturating_sub(2)), (v.floor() as u32).min(h.saturating_sub(2)));
                 let (fx, fy) = (u - x0 as f64, v - y0 as f64);
-                let q = |a: f64| (a * 256.0).round() as u16;
-                let (w11, w10, w01) = (q(fx * fy), q(fx * (1.0 - fy)), q((1.0 - fx) * fy));
-                let w00 = 256 - w11 - w10 - w01;
+                // Quantise the fractions first, then split: the four weights are non-negative and sum to 256 exactly
+                // (rounding the four products independently can overshoot).
+                let (a, b) = ((fx * 256.0).round() as u16, (fy * 256.0).round() as u16);
+                let w11 = ((a as u32 * b as u32 + 128) >> 8) as u16;
+                let (w10, w01) = (a - w11, b - w11);
+                let w00 = 256 + w11 - a - b;
                 bilinear.push((y0 * w + x0, [w00, w10, w01, w11]));
                 nearest.push((v + 0.5) as u32 * w + (u + 0.5) as u32);
             }
@@ -254,6 +257,28 @@ mod tests {
             assert!(x.abs_diff(ix) <= 1 && y.abs_diff(iy) <= 1, "depth landed at {x},{y}, expected {ix},{iy}");
         }
         assert!(undistorted.colour.pixel(ix, iy)[0] > 0 || undistorted.colour.data().iter().any(|&v| v > 0));
+    }
+
+    #[test]
+    fn remapping_keeps_flat_images_flat_and_samples_every_weight_within_range() {
+        // TUM freiburg1's lens: strong enough that every fractional position occurs.
+        let cam = PinholeCamera::new(640, 480, 517.3, 516.5, 318.6, 255.3).with_distortion(Distortion {
+            k1: 0.2624,
+            k2: -0.9531,
+            p1: -0.0054,
+            p2: 0.0026,
+            k3: 1.1633,
+        });
+        let map = UndistortMap::new(&cam);
+        let flat = map.remap_colour(&Image::filled(640, 480, 3, 200u8));
+        let inside: Vec<_> = map.bilinear.iter().zip(flat.data().chunks(3)).filter(|(b, _)| b.0 != OUTSIDE).collect();
+        assert!(inside.len() > 640 * 480 * 9 / 10, "{} pixels inside", inside.len());
+        for ((_, weights), pixel) in inside {
+            assert_eq!(weights.iter().map(|&w| w as u32).sum::<u32>(), 256);
+            assert_eq!(pixel, &[200, 200, 200]);
+        }
+        let depth = map.remap_depth(&Image::filled(640, 480, 1, 5000u16));
+        assert!(depth.data().iter().all(|&d| d == 0 || d == 5000));
     }
 
     #[test]

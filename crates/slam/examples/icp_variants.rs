@@ -1,5 +1,6 @@
-//! Development probe: per consecutive frame pair of a TUM folder, the error of RANSAC, ICP from RANSAC, ICP from the
-//! ground truth and the joint ICP+photometric alignment, against the ground-truth relative motion.
+//! Which front end wins: per consecutive frame pair of a TUM folder (default: the fr1/rpy head), the error of RANSAC
+//! alone, and of dense alignment variants started from RANSAC and from the ground truth, against motion capture.
+//! Run: `cargo run --release -p matfusion-slam --example icp_variants [DIR [FRAME_GAP]]`.
 use matfusion_core::se3::rotation_angle;
 use matfusion_core::Pose;
 use matfusion_slam::features::{grey_of, FeatureExtractor, OrbConfig, OrbExtractor};
@@ -34,17 +35,14 @@ fn main() {
         let e = a.inverse() * b;
         (e.translation.vector.norm() * 1000.0, rotation_angle(&e).to_degrees())
     };
+    // Explicit settings (not the defaults, which are the winner): full finest level, 1 cm Huber unless named.
+    let base = IcpConfig { photometric_weight: 0.0, huber_m: 0.01, finest_stride: 1, ..IcpConfig::default() };
     let variants: Vec<(&str, IcpConfig)> = vec![
-        ("icp", IcpConfig::default()),
-        ("icp+photo0.1", IcpConfig { photometric_weight: 0.1, ..Default::default() }),
-        ("icp+photo0.2", IcpConfig { photometric_weight: 0.2, ..Default::default() }),
-        ("icp+photo0.4", IcpConfig { photometric_weight: 0.4, ..Default::default() }),
-        ("photo0.1 huber2mm", IcpConfig { photometric_weight: 0.1, huber_m: 0.002, ..Default::default() }),
-        ("photo0.1 stride2", IcpConfig { photometric_weight: 0.1, finest_stride: 2, ..Default::default() }),
-        (
-            "photo0.1 [0,6,8,10]",
-            IcpConfig { photometric_weight: 0.1, iterations: vec![0, 6, 8, 10], ..Default::default() },
-        ),
+        ("icp", base.clone()),
+        ("icp+photometric 0.1", IcpConfig { photometric_weight: 0.1, ..base.clone() }),
+        ("icp+photometric 0.3", IcpConfig { photometric_weight: 0.3, ..base.clone() }),
+        ("icp+photometric 0.1, huber 2mm", IcpConfig { photometric_weight: 0.1, huber_m: 0.002, ..base.clone() }),
+        ("default (the above, stride 2)", IcpConfig::default()),
     ];
     let mut sums = vec![(0.0, 0.0); 2 + 2 * variants.len()];
     let mut n = 0;
