@@ -347,25 +347,14 @@ fn slam_bad_input() {
     assert_one_line_error(&out, "/no/such/folder");
     let Some(dir) = shared("tum_fr1_rpy_head") else { return };
     let config = tmp.path().join("slam.toml");
-    std::fs::write(&config, "[icp]\nhuber_m = \"big\"\n").unwrap();
-    let out = matfusion(&[
-        "slam",
-        dir.to_str().unwrap(),
-        "--out",
-        out_path.to_str().unwrap(),
-        "--config",
-        config.to_str().unwrap(),
-    ]);
-    assert_one_line_error(&out, "slam.toml");
-    std::fs::write(&config, "[pyramid]\nmin_depth_m = 3.0\nmax_depth_m = 1.0\n").unwrap();
-    let out = matfusion(&[
-        "slam",
-        dir.to_str().unwrap(),
-        "--out",
-        out_path.to_str().unwrap(),
-        "--config",
-        config.to_str().unwrap(),
-    ]);
-    assert_one_line_error(&out, "depth range");
+    let with_config = |text: &str| {
+        std::fs::write(&config, text).unwrap();
+        let args =
+            ["slam", dir.to_str().unwrap(), "--out", out_path.to_str().unwrap(), "--config", config.to_str().unwrap()];
+        matfusion(&args)
+    };
+    assert_one_line_error(&with_config("[icp]\nhuber_m = \"big\"\n"), "slam.toml:2");
+    assert_one_line_error(&with_config("[icp]\nno_such_field = 1\n"), "no_such_field");
+    assert_one_line_error(&with_config("[pyramid]\nmin_depth_m = 3.0\nmax_depth_m = 1.0\n"), "depth range");
     assert!(!out_path.exists(), "nothing written on failure");
 }
