@@ -7,14 +7,14 @@ use std::time::Instant;
 use matfusion_core::frame::UndistortMap;
 use matfusion_core::se3::rotation_angle;
 use matfusion_core::{DepthImage, PinholeCamera, Pose, RgbdFrame};
-use nalgebra::{Matrix6, Point3};
+use nalgebra::Matrix6;
 use serde::{Deserialize, Serialize};
 
 use crate::error::SlamError;
 use crate::features::{grey_of, FeatureExtractor, Features, OrbConfig, OrbExtractor};
 use crate::icp::{align, IcpConfig, IcpResult};
 use crate::keyframe::{lift_features, Keyframe, KeyframeConfig, PyramidCache};
-use crate::matching::{match_by_projection, match_mutual, Match, MatchConfig};
+use crate::matching::{match_by_projection, match_mutual, MatchConfig};
 use crate::place::{PlaceConfig, Vocabulary};
 use crate::pose_graph::{adjoint, Edge, PoseGraph, PoseGraphConfig, Summary};
 use crate::pyramid::{FramePyramid, PyramidConfig};
@@ -567,18 +567,6 @@ impl Slam {
         self.stats.reinitialisations += 1;
     }
 
-    /// Current-frame features matched to a keyframe's 3-D points, as RANSAC pairs `(current point, keyframe point)`.
-    fn correspondences(
-        &self,
-        keyframe: &Keyframe,
-        current: &Features,
-        current_points: &[Option<Point3<f64>>],
-        matches: &[Match],
-    ) -> (Vec<Point3<f64>>, Vec<Point3<f64>>) {
-        let _ = current;
-        matches.iter().filter_map(|m| Some((current_points[m.train]?, keyframe.points[m.query]?))).unzip()
-    }
-
     /// RANSAC `keyframe_from_camera` from features; guided by `prior` when there is one.
     fn feature_pose(
         &self,
@@ -604,7 +592,9 @@ impl Slam {
             matches = match_mutual(&keyframe.features, features, &self.config.matching);
         }
         let points = lift_features(features, &prepared.frame, &camera, &self.config.pyramid);
-        let (source, target) = self.correspondences(keyframe, features, &points, &matches);
+        // RANSAC pairs (current point, keyframe point) of the matches where both have depth.
+        let (source, target): (Vec<_>, Vec<_>) =
+            matches.iter().filter_map(|m| Some((points[m.train]?, keyframe.points[m.query]?))).unzip();
         let config = RansacConfig { min_inliers, ..self.config.ransac.clone() };
         ransac_rigid(&source, &target, &config)
     }
