@@ -39,7 +39,10 @@ pub struct Match {
 /// Hamming distance of two 256-bit descriptors.
 #[inline]
 pub fn hamming(a: &Descriptor, b: &Descriptor) -> u32 {
-    let word = |d: &Descriptor, i: usize| u64::from_le_bytes(d[i * 8..i * 8 + 8].try_into().expect("8 bytes"));
+    let word = |d: &Descriptor, i: usize| {
+        let w = &d[i * 8..];
+        u64::from_le_bytes([w[0], w[1], w[2], w[3], w[4], w[5], w[6], w[7]])
+    };
     (0..4).map(|i| (word(a, i) ^ word(b, i)).count_ones()).sum()
 }
 

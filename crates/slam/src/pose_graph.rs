@@ -235,12 +235,15 @@ impl PoseGraph {
         if self.nodes.len() < 2 || self.edges.is_empty() {
             return Ok(summary);
         }
-        let reused = self.structure.as_ref().is_some_and(|s| s.matches(self.nodes.len(), &self.edges));
-        if !reused {
-            self.structure = Some(Structure::new(self.nodes.len(), &self.edges)?);
-        }
-        summary.reused_symbolic = reused;
-        let structure = self.structure.as_ref().expect("built above");
+        let owned = match self.structure.take() {
+            Some(s) if s.matches(self.nodes.len(), &self.edges) => {
+                summary.reused_symbolic = true;
+                s
+            }
+            _ => Structure::new(self.nodes.len(), &self.edges)?,
+        };
+        // Owned during the solve (the nodes change under it), put back for the next call.
+        let structure = &owned;
         let n = 6 * (self.nodes.len() - 1);
         let mut cost = initial_cost;
         let mut lambda = None;
@@ -273,10 +276,10 @@ impl PoseGraph {
                 poses
             });
             let step_size = step.as_ref().map_or(f64::INFINITY, |s| s.iter().fold(0.0f64, |m, v| m.max(v.abs())));
-            let new_cost = candidate.as_ref().map_or(f64::INFINITY, |p| self.cost_at(p));
-            if new_cost.is_finite() && new_cost < cost {
+            let improved = candidate.map(|p| (self.cost_at(&p), p)).filter(|(c, _)| c.is_finite() && *c < cost);
+            if let Some((new_cost, poses)) = improved {
                 let decrease = (cost - new_cost) / cost.max(f64::MIN_POSITIVE);
-                self.nodes = candidate.expect("finite cost has poses");
+                self.nodes = poses;
                 cost = new_cost;
                 lambda = Some(lambda_now / 3.0);
                 nu = 2.0;
@@ -291,6 +294,7 @@ impl PoseGraph {
                 }
             }
         }
+        self.structure = Some(owned);
         summary.final_cost = cost;
         summary.seconds = start.elapsed().as_secs_f64();
         Ok(summary)

@@ -7,7 +7,7 @@ use std::time::Instant;
 use matfusion_core::frame::UndistortMap;
 use matfusion_core::se3::rotation_angle;
 use matfusion_core::{DepthImage, PinholeCamera, Pose, RgbdFrame};
-use nalgebra::Matrix6;
+use nalgebra::{Matrix6, Point3};
 use serde::{Deserialize, Serialize};
 
 use crate::error::SlamError;
@@ -267,6 +267,8 @@ struct Prepared {
     frame: Arc<RgbdFrame>,
     pyramid: Arc<FramePyramid>,
     features: Features,
+    /// `features` lifted to 3-D in this frame (once per frame: tracking, relocalisation and the keyframe share it).
+    points: Vec<Option<Point3<f64>>>,
 }
 
 /// The RGB-D SLAM system. Feed frames in order with [`Slam::track`]; read poses with [`Slam::trajectory`].
@@ -410,7 +412,9 @@ impl Slam {
             || FramePyramid::new(&frame, &self.config.pyramid),
             || self.extractor.extract(&grey_of(&frame.colour), frame.colour.width(), frame.colour.height()),
         );
-        Ok(Prepared { frame: Arc::new(frame), pyramid: Arc::new(pyramid), features: features? })
+        let features = features?;
+        let points = lift_features(&features, &frame, &self.tracking_camera(), &self.config.pyramid);
+        Ok(Prepared { frame: Arc::new(frame), pyramid: Arc::new(pyramid), features, points })
     }
 
     /// Tracks one frame. Errors are for unusable input only; a failed alignment is [`TrackingState::Lost`].
@@ -457,7 +461,7 @@ impl Slam {
             self.stats.lost_frames += 1;
             self.lost_since += 1;
             if self.lost_since >= self.config.tracking.reinitialise_after_lost {
-                self.reinitialise(prepared, index, timestamp);
+                self.reinitialise(prepared, index, timestamp)?;
                 return Ok(self.finish_outcome(outcome, start, true));
             }
             outcome.state = TrackingState::Lost;
@@ -492,8 +496,11 @@ impl Slam {
                 information,
                 huber: None,
             })?;
-            self.frames.last_mut().expect("recorded above").keyframe = id;
-            self.frames.last_mut().expect("recorded above").keyframe_from_camera = Pose::identity();
+            if let Some(frame) = self.frames.last_mut() {
+                // The new keyframe is this frame: it is its own reference from now on.
+                frame.keyframe = id;
+                frame.keyframe_from_camera = Pose::identity();
+            }
             outcome.loop_closures = self.close_loops(id, reference)?;
             return Ok(self.finish_outcome(outcome, start, true));
         }
@@ -501,10 +508,9 @@ impl Slam {
     }
 
     fn finish_outcome(&self, mut outcome: FrameOutcome, start: Instant, keyframe: bool) -> FrameOutcome {
-        let last = self.frames.last().expect("a tracked frame was recorded");
         outcome.state = TrackingState::Tracking;
         outcome.keyframe = keyframe;
-        outcome.world_from_camera = Some(self.graph.nodes[last.keyframe] * last.keyframe_from_camera);
+        outcome.world_from_camera = self.frames.last().map(|f| self.graph.nodes[f.keyframe] * f.keyframe_from_camera);
         outcome.seconds = start.elapsed().as_secs_f64();
         outcome
     }
@@ -526,13 +532,11 @@ impl Slam {
     }
 
     fn add_keyframe(&mut self, prepared: Prepared, world_from_camera: Pose, motion: f64) -> usize {
-        let camera = self.tracking_camera();
-        let features = prepared.features;
-        let points = lift_features(&features, &prepared.frame, &camera, &self.config.pyramid);
+        let Prepared { frame, pyramid, features, points } = prepared;
         let id = self.graph.add_node(world_from_camera);
         let bow = self.vocabulary.as_ref().map(|v| v.transform(&features.descriptors));
-        self.keyframes.push(Keyframe { id, frame: prepared.frame, features, points, bow, motion });
-        self.pyramids.insert(id, prepared.pyramid);
+        self.keyframes.push(Keyframe { id, frame, features, points, bow, motion });
+        self.pyramids.insert(id, pyramid);
         self.reference = Some(id);
         self.state = TrackingState::Tracking;
         self.last_keyframe_from_camera = Pose::identity();
@@ -549,7 +553,7 @@ impl Slam {
         id
     }
 
-    fn reinitialise(&mut self, prepared: Prepared, index: usize, timestamp: f64) {
+    fn reinitialise(&mut self, prepared: Prepared, index: usize, timestamp: f64) -> Result<(), SlamError> {
         let last = self.frames.last().map(|f| (f.keyframe, f.keyframe_from_camera));
         let (anchor, anchor_from_camera) = last.unwrap_or((0, Pose::identity()));
         let world_from_camera = self.graph.nodes[anchor] * anchor_from_camera;
@@ -558,24 +562,29 @@ impl Slam {
         let id = self.add_keyframe(prepared, world_from_camera, motion);
         // A weak edge (1 m, ~60° standard deviations) keeps the graph connected without pretending to know the motion.
         let information = Matrix6::from_diagonal(&nalgebra::Vector6::new(1.0, 1.0, 1.0, 1.0, 1.0, 1.0));
-        self.graph
-            .add_edge(Edge { from: anchor, to: id, measurement: anchor_from_camera, information, huber: None })
-            .expect("nodes exist and the information is positive definite");
+        self.graph.add_edge(Edge {
+            from: anchor,
+            to: id,
+            measurement: anchor_from_camera,
+            information,
+            huber: None,
+        })?;
         self.record(index, timestamp, id, Pose::identity());
         self.velocity = Pose::identity();
         self.lost_since = 0;
         self.stats.reinitialisations += 1;
+        Ok(())
     }
 
-    /// RANSAC `keyframe_from_camera` from features; guided by `prior` when there is one.
+    /// RANSAC `keyframe_from_camera` from a frame's features and their 3-D points; guided by `prior` when there is one.
     fn feature_pose(
         &self,
         keyframe: &Keyframe,
-        prepared: &Prepared,
+        features: &Features,
+        points: &[Option<Point3<f64>>],
         prior: Option<&Pose>,
         min_inliers: usize,
     ) -> Option<RansacFit> {
-        let features = &prepared.features;
         let camera = self.tracking_camera();
         let mut matches = prior.map_or_else(Vec::new, |keyframe_from_camera| {
             let camera_from_keyframe = keyframe_from_camera.inverse();
@@ -591,7 +600,6 @@ impl Slam {
         if matches.len() < self.config.tracking.min_guided_matches {
             matches = match_mutual(&keyframe.features, features, &self.config.matching);
         }
-        let points = lift_features(features, &prepared.frame, &camera, &self.config.pyramid);
         // RANSAC pairs (current point, keyframe point) of the matches where both have depth.
         let (source, target): (Vec<_>, Vec<_>) =
             matches.iter().filter_map(|m| Some((points[m.train]?, keyframe.points[m.query]?))).unzip();
@@ -610,7 +618,13 @@ impl Slam {
     fn track_against(&mut self, reference: usize, prepared: &Prepared) -> Option<(usize, Pose, IcpResult)> {
         let predicted = self.last_keyframe_from_camera * self.velocity;
         let keyframe = &self.keyframes[reference];
-        let fit = self.feature_pose(keyframe, prepared, Some(&predicted), self.config.ransac.min_inliers);
+        let fit = self.feature_pose(
+            keyframe,
+            &prepared.features,
+            &prepared.points,
+            Some(&predicted),
+            self.config.ransac.min_inliers,
+        );
         let reference_pyramid = self.pyramids.get(keyframe, &self.config.pyramid);
         let mut initials = Vec::with_capacity(2);
         if let Some(fit) = &fit {
@@ -646,7 +660,9 @@ impl Slam {
         candidates.truncate(self.config.tracking.relocalisation_candidates);
         for (id, _) in candidates {
             let keyframe = &self.keyframes[id];
-            let Some(fit) = self.feature_pose(keyframe, prepared, None, self.config.loops.min_inliers) else {
+            let Some(fit) =
+                self.feature_pose(keyframe, &prepared.features, &prepared.points, None, self.config.loops.min_inliers)
+            else {
                 continue;
             };
             let pyramid = self.pyramids.get(keyframe, &self.config.pyramid);
@@ -689,18 +705,17 @@ impl Slam {
         candidates.sort_unstable();
         candidates.dedup();
 
-        let current = &self.keyframes[id];
-        let prepared = Prepared {
-            frame: current.frame.clone(),
-            pyramid: self.pyramids.get(current, &self.config.pyramid),
-            features: current.features.clone(),
-        };
+        let current_pyramid = self.pyramids.get(&self.keyframes[id], &self.config.pyramid);
         let mut loops = 0;
         for j in candidates {
             let candidate = &self.keyframes[j];
-            let Some(fit) = self.feature_pose(candidate, &prepared, None, config.min_inliers) else { continue };
+            let current = &self.keyframes[id];
+            let Some(fit) = self.feature_pose(candidate, &current.features, &current.points, None, config.min_inliers)
+            else {
+                continue;
+            };
             let pyramid = self.pyramids.get(candidate, &self.config.pyramid);
-            let icp = align(&pyramid, &prepared.pyramid, &fit.target_from_source, &self.config.icp);
+            let icp = align(&pyramid, &current_pyramid, &fit.target_from_source, &self.config.icp);
             if !icp.success || icp.overlap < config.min_overlap {
                 continue;
             }
