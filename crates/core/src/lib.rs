@@ -11,6 +11,7 @@ pub mod error;
 pub mod frame;
 pub mod image;
 pub mod material;
+pub mod probabilities;
 pub mod se3;
 pub mod trajectory;
 
@@ -18,6 +19,7 @@ pub use camera::{Distortion, PinholeCamera};
 pub use error::{Error, Result};
 pub use frame::{DepthImage, RgbdFrame};
 pub use image::{Image, RgbImage};
-pub use material::{Material, UNKNOWN_LABEL};
+pub use material::{Material, NUM_MATERIALS, UNKNOWN_LABEL};
+pub use probabilities::ClassProbabilities;
 pub use se3::Pose;
 pub use trajectory::{StampedPose, Trajectory};

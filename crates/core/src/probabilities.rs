@@ -1,0 +1,144 @@
+//! Per-pixel class probabilities: what a segmenter produces and what the map fuses.
+
+use crate::error::{Error, Result};
+use crate::image::Image;
+
+/// Class probabilities of an image, planar (`[class][row][col]`, DESIGN.md), each pixel's values summing to 1.
+/// Its size may differ from the frame it belongs to (networks run at their own resolution); consumers sample it
+/// by relative position.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ClassProbabilities {
+    width: u32,
+    height: u32,
+    classes: usize,
+    data: Vec<f32>,
+}
+
+impl ClassProbabilities {
+    /// Wraps planar probabilities; rejects a wrong length, no classes, and values that are not finite or outside
+    /// [0, 1] (a segmenter bug must not reach the map as NaN).
+    pub fn new(width: u32, height: u32, classes: usize, data: Vec<f32>) -> Result<Self> {
+        let expected = width as usize * height as usize * classes;
+        if classes == 0 || width == 0 || height == 0 {
+            return Err(Error::Invalid(format!("class probabilities of size {width}x{height}x{classes}: empty")));
+        }
+        if data.len() != expected {
+            return Err(Error::Invalid(format!(
+                "class probabilities of size {width}x{height}x{classes} need {expected} values, got {}",
+                data.len()
+            )));
+        }
+        if let Some(i) = data.iter().position(|p| !(0.0..=1.0).contains(p)) {
+            let pixel = i % (width as usize * height as usize);
+            return Err(Error::Invalid(format!(
+                "class probabilities: value {} of class {} at pixel ({}, {}) is not a probability",
+                data[i],
+                i / (width as usize * height as usize),
+                pixel % width as usize,
+                pixel / width as usize
+            )));
+        }
+        Ok(ClassProbabilities { width, height, classes, data })
+    }
+
+    /// Probabilities from a softmax over planar logits (numerically stable).
+    pub fn from_logits(width: u32, height: u32, classes: usize, logits: &[f32]) -> Result<Self> {
+        let n = width as usize * height as usize;
+        if logits.len() != n * classes || logits.iter().any(|v| !v.is_finite()) {
+            return Err(Error::Invalid(format!(
+                "logits of size {width}x{height}x{classes}: {} values or a non-finite one",
+                logits.len()
+            )));
+        }
+        let mut data = vec![0.0f32; n * classes];
+        for i in 0..n {
+            let max = (0..classes).map(|c| logits[c * n + i]).fold(f32::NEG_INFINITY, f32::max);
+            let mut sum = 0.0;
+            for c in 0..classes {
+                let e = (logits[c * n + i] - max).exp();
+                data[c * n + i] = e;
+                sum += e;
+            }
+            for c in 0..classes {
+                data[c * n + i] /= sum;
+            }
+        }
+        ClassProbabilities::new(width, height, classes, data)
+    }
+
+    /// Width in pixels.
+    pub fn width(&self) -> u32 {
+        self.width
+    }
+
+    /// Height in pixels.
+    pub fn height(&self) -> u32 {
+        self.height
+    }
+
+    /// Number of classes.
+    pub fn classes(&self) -> usize {
+        self.classes
+    }
+
+    /// The planar values.
+    pub fn data(&self) -> &[f32] {
+        &self.data
+    }
+
+    /// Probability of `class` at pixel (`x`, `y`).
+    pub fn at(&self, x: u32, y: u32, class: usize) -> f32 {
+        let n = self.width as usize * self.height as usize;
+        self.data[class * n + y as usize * self.width as usize + x as usize]
+    }
+
+    /// The pixel of this image that covers pixel (`x`, `y`) of an image of size `width`×`height`.
+    pub fn pixel_for(&self, x: u32, y: u32, width: u32, height: u32) -> (u32, u32) {
+        let sx = ((x as u64 * self.width as u64) / width.max(1) as u64) as u32;
+        let sy = ((y as u64 * self.height as u64) / height.max(1) as u64) as u32;
+        (sx.min(self.width - 1), sy.min(self.height - 1))
+    }
+
+    /// The most probable class per pixel and its probability.
+    pub fn argmax(&self) -> (Image<u8>, Image<f32>) {
+        let n = self.width as usize * self.height as usize;
+        let mut labels = Vec::with_capacity(n);
+        let mut confidence = Vec::with_capacity(n);
+        for i in 0..n {
+            let (best, p) = (0..self.classes)
+                .map(|c| (c, self.data[c * n + i]))
+                .fold((0, f32::NEG_INFINITY), |a, b| if b.1 > a.1 { b } else { a });
+            labels.push(best.min(254) as u8);
+            confidence.push(p);
+        }
+        // Invariant: both vectors have width × height elements with one channel.
+        (
+            Image::from_vec(self.width, self.height, 1, labels).expect("sizes match"),
+            Image::from_vec(self.width, self.height, 1, confidence).expect("sizes match"),
+        )
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn softmax_and_argmax() {
+        let logits = vec![0.0, 2.0, 1.0, 0.0];
+        let p = ClassProbabilities::from_logits(2, 1, 2, &logits).unwrap();
+        assert!((p.at(0, 0, 0) + p.at(0, 0, 1) - 1.0).abs() < 1e-6);
+        let (labels, conf) = p.argmax();
+        assert_eq!(labels.data(), &[1, 0]);
+        assert!((conf.data()[1] - 1.0 / (1.0 + (-2.0f32).exp())).abs() < 1e-6);
+        assert_eq!(p.pixel_for(639, 479, 640, 480), (1, 0));
+    }
+
+    #[test]
+    fn rejects_bad_values() {
+        assert!(ClassProbabilities::new(1, 1, 2, vec![0.5, f32::NAN]).is_err());
+        assert!(ClassProbabilities::new(1, 1, 2, vec![0.5]).is_err());
+        assert!(ClassProbabilities::new(1, 1, 0, vec![]).is_err());
+        assert!(ClassProbabilities::from_logits(1, 1, 2, &[0.0, f32::INFINITY]).is_err());
+    }
+}

@@ -1,0 +1,151 @@
+//! Material fusion of a labelled keyframe: its pixels are back-projected into a semantic point cloud (the seed's
+//! intermediate product), the points are grouped by the voxel they fall in, and each voxel receives one Bayesian
+//! factor per keyframe from the mean probabilities of its points.
+
+use nalgebra::{Point3, Vector3};
+use rayon::prelude::*;
+
+use matfusion_core::{ClassProbabilities, Error, Result};
+
+use crate::config::FusionConfig;
+use crate::grid::{split_voxel, VoxelGrid};
+use crate::integrate::DepthView;
+use crate::semantics::{contribution, BlockSemantics};
+
+/// A keyframe's semantic point cloud in its camera frame: one point per probability pixel with valid depth.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct SemanticCloud {
+    /// Points, camera frame, metres.
+    pub points_camera: Vec<[f32; 3]>,
+    /// Colour of each point.
+    pub colours: Vec<[u8; 3]>,
+    /// Class probabilities of each point, `classes` per point.
+    pub probabilities: Vec<f32>,
+    /// Number of classes.
+    pub classes: usize,
+}
+
+impl SemanticCloud {
+    /// Back-projects every pixel of `probabilities` (sampled at the matching pixel of the full-size depth) of
+    /// `view` with depth within `min_depth..max_depth`.
+    pub fn from_view(view: &DepthView, probabilities: &ClassProbabilities, min_depth: f32, max_depth: f32) -> Self {
+        let (w, h) = (view.camera.width, view.camera.height);
+        let (pw, ph) = (probabilities.width(), probabilities.height());
+        let classes = probabilities.classes();
+        let cam = view.camera;
+        let mut cloud = SemanticCloud { classes, ..Default::default() };
+        for py in 0..ph {
+            for px in 0..pw {
+                // The full-resolution pixel at the centre of this probability pixel.
+                let x = ((((px as f64 + 0.5) * w as f64 / pw as f64) - 0.5).round() as u32).min(w - 1);
+                let y = ((((py as f64 + 0.5) * h as f64 / ph as f64) - 0.5).round() as u32).min(h - 1);
+                let d = view.depth.data()[(y * w + x) as usize];
+                if !(d.is_finite() && d > min_depth && d < max_depth) {
+                    continue;
+                }
+                let p = cam.unproject(&nalgebra::Point2::new(x as f64, y as f64), d as f64);
+                cloud.points_camera.push([p.x as f32, p.y as f32, p.z as f32]);
+                let c = view.colour.pixel(x, y);
+                cloud.colours.push([c[0], c[1], c[2]]);
+                cloud.probabilities.extend((0..classes).map(|c| probabilities.at(px, py, c)));
+            }
+        }
+        cloud
+    }
+
+    /// Number of points.
+    pub fn len(&self) -> usize {
+        self.points_camera.len()
+    }
+
+    /// Whether there are no points.
+    pub fn is_empty(&self) -> bool {
+        self.points_camera.is_empty()
+    }
+}
+
+/// Statistics of one fusion.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct FusionStats {
+    /// Points of the cloud.
+    pub points: usize,
+    /// Voxels that received a factor.
+    pub voxels: usize,
+    /// Points whose voxel lies in no allocated block (no depth was integrated there).
+    pub outside: usize,
+}
+
+/// Adds (`sign` = 1) or removes (`sign` = −1) a keyframe's cloud, seen from `view.world_from_camera`.
+pub fn fuse(
+    grid: &mut VoxelGrid,
+    config: &FusionConfig,
+    voxel_size: f32,
+    cloud: &SemanticCloud,
+    view: &DepthView,
+    sign: f32,
+) -> Result<FusionStats> {
+    let l = cloud.classes;
+    if cloud.probabilities.len() != cloud.len() * l {
+        return Err(Error::Invalid(format!(
+            "semantic cloud: {} points but {} probabilities for {l} classes",
+            cloud.len(),
+            cloud.probabilities.len()
+        )));
+    }
+    let pose = view.world_from_camera.cast::<f32>();
+    // Voxel of each point, then points grouped by voxel: one factor per voxel and keyframe.
+    let mut keyed: Vec<(u32, u16, u32)> = Vec::with_capacity(cloud.len());
+    let mut outside = 0;
+    for (k, p) in cloud.points_camera.iter().enumerate() {
+        let q = pose * Point3::from(Vector3::from(*p));
+        let v =
+            [(q.x / voxel_size).floor() as i32, (q.y / voxel_size).floor() as i32, (q.z / voxel_size).floor() as i32];
+        let (b, i) = split_voxel(v);
+        match grid.find(&b) {
+            Some(index) => keyed.push((index, i as u16, k as u32)),
+            None => outside += 1,
+        }
+    }
+    keyed.par_sort_unstable();
+    // Ranges of `keyed` per block, for parallel updates of disjoint blocks.
+    let mut ranges: Vec<(u32, usize, usize)> = Vec::new();
+    for (n, &(b, _, _)) in keyed.iter().enumerate() {
+        match ranges.last_mut() {
+            Some(r) if r.0 == b => r.2 = n + 1,
+            _ => ranges.push((b, n, n + 1)),
+        }
+    }
+    let mut range_of = vec![usize::MAX; grid.len()];
+    ranges.iter().enumerate().for_each(|(r, &(b, _, _))| range_of[b as usize] = r);
+    let (blocks, _) = grid.arena_mut();
+    let storage = config.storage;
+    let voxels: usize = blocks
+        .par_iter_mut()
+        .enumerate()
+        .filter(|(b, _)| range_of[*b] != usize::MAX)
+        .map(|(b, block)| {
+            let (_, start, end) = ranges[range_of[b]];
+            let semantics = block.semantics.get_or_insert_with(|| Box::new(BlockSemantics::new(l, storage)));
+            let mut mean = vec![0.0f32; l];
+            let mut voxels = 0;
+            let mut s = start;
+            while s < end {
+                let voxel = keyed[s].1;
+                let mut e = s;
+                mean.iter_mut().for_each(|m| *m = 0.0);
+                while e < end && keyed[e].1 == voxel {
+                    let k = keyed[e].2 as usize;
+                    mean.iter_mut().zip(&cloud.probabilities[k * l..(k + 1) * l]).for_each(|(m, &p)| *m += p);
+                    e += 1;
+                }
+                let n = (e - s) as f32;
+                mean.iter_mut().for_each(|m| *m /= n);
+                semantics.apply(voxel as usize, &contribution(&mean, config), sign);
+                voxels += 1;
+                s = e;
+            }
+            voxels
+        })
+        .sum();
+    Ok(FusionStats { points: cloud.len(), voxels, outside })
+}
