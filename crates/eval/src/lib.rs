@@ -4,6 +4,7 @@
 #![deny(missing_docs)]
 
 pub mod segmentation;
+pub mod simulated;
 pub mod trajectory;
 
 /// Umeyama alignment lives in `matfusion-core` (SLAM uses it too); re-exported here for evaluation code.

@@ -53,7 +53,7 @@ pub fn surface_points(grid: &VoxelGrid, voxel_size: f32, truncation: f32) -> Lab
             // Distance in voxel units is sdf × truncation / voxel_size along the unit gradient.
             let shift = if norm2 > 1e-12 { sdf / norm2 } else { 0.0 };
             let on_surface: [f32; 3] = std::array::from_fn(|k| g[k] - shift * gradient[k]);
-            let (label, confidence) = block.semantics.as_ref().and_then(|s| s.best(i)).unwrap_or((UNKNOWN_LABEL, 0.0));
+            let (label, confidence) = sampler.label_near(on_surface).unwrap_or((UNKNOWN_LABEL, 0.0));
             points.push(on_surface.map(|c| (c + 0.5) * voxel_size), block.colour[i], label, confidence);
         }
     }
