@@ -8,6 +8,7 @@
 
 pub mod config;
 pub mod crf3d;
+pub mod evaluation;
 pub mod export;
 pub mod fuse;
 mod glyphs;
@@ -22,6 +23,7 @@ pub mod store;
 
 pub use config::{FusionConfig, FusionRule, MapConfig, ReintegrationConfig, SemanticStorage};
 pub use crf3d::{regularise, MapCrfConfig};
+pub use evaluation::{MapEvaluation, MapScores};
 pub use export::{
     material_areas, surface_points, write_areas_csv, write_labelled_mesh, write_legend_png, MeshColouring,
 };

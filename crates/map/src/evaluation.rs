@@ -1,0 +1,130 @@
+//! 3D evaluation as the seed's Table III: the fused labels ray-cast into frames with ground-truth labels, scored
+//! against them beside the single-frame predictions of the same frames, plus the surface's distance to the
+//! ground-truth depth and its completeness.
+
+use matfusion_core::{Error, Image, PinholeCamera, Pose, Result, UNKNOWN_LABEL};
+use matfusion_eval::{ConfusionMatrix, SegmentationScores};
+
+use crate::map::SemanticMap;
+
+/// Accumulates scores over frames.
+#[derive(Debug, Clone)]
+pub struct MapEvaluation {
+    map: ConfusionMatrix,
+    frame: ConfusionMatrix,
+    frames_with_predictions: usize,
+    surface_errors: Vec<f32>,
+    reference_pixels: u64,
+    complete_pixels: u64,
+    tolerance_m: f32,
+}
+
+/// The figures of [`MapEvaluation`].
+#[derive(Debug, Clone, PartialEq)]
+pub struct MapScores {
+    /// Scores of the ray-cast map labels.
+    pub map: SegmentationScores,
+    /// Scores of the single-frame predictions on the same pixels (when predictions were given).
+    pub frame: Option<SegmentationScores>,
+    /// Mean |map depth − true depth| where both exist, metres.
+    pub surface_error_mean_m: f64,
+    /// Median of the same.
+    pub surface_error_median_m: f64,
+    /// Fraction of pixels with true depth where the map has a surface within the tolerance.
+    pub completeness: f64,
+    /// Confusion matrix of the map labels.
+    pub map_confusion: ConfusionMatrix,
+}
+
+impl MapEvaluation {
+    /// An empty evaluation over `classes` classes; a pixel is complete when the map's depth is within
+    /// `tolerance_m` of the truth.
+    pub fn new(classes: usize, tolerance_m: f32) -> Self {
+        MapEvaluation {
+            map: ConfusionMatrix::new(classes),
+            frame: ConfusionMatrix::new(classes),
+            frames_with_predictions: 0,
+            surface_errors: Vec::new(),
+            reference_pixels: 0,
+            complete_pixels: 0,
+            tolerance_m,
+        }
+    }
+
+    /// Scores one frame seen from `world_from_camera` (the pose the map was built with). Pixels count where the
+    /// true label is a class and the true depth is within the map's range; `prediction` (any size, sampled by
+    /// nearest neighbour) is the segmenter's own label image of this frame. `what` names the frame in errors.
+    pub fn add_frame(
+        &mut self,
+        map: &SemanticMap,
+        camera: &PinholeCamera,
+        world_from_camera: &Pose,
+        truth_labels: &Image<u8>,
+        truth_depth: &Image<f32>,
+        prediction: Option<&Image<u8>>,
+        what: &str,
+    ) -> Result<()> {
+        let (w, h) = (camera.width, camera.height);
+        for (name, size) in [("labels", (truth_labels.width(), truth_labels.height())), ("depth", (truth_depth.width(), truth_depth.height()))] {
+            if size != (w, h) {
+                return Err(Error::Invalid(format!("{what}: {name} are {}x{}, camera {w}x{h}", size.0, size.1)));
+            }
+        }
+        let rendered = map.raycast(camera, world_from_camera);
+        let (min, max) = (map.config().min_depth, map.config().max_depth);
+        let mut truth = Vec::new();
+        let mut fused = Vec::new();
+        let mut single = Vec::new();
+        for y in 0..h {
+            for x in 0..w {
+                let i = (y * w + x) as usize;
+                let d = truth_depth.data()[i];
+                if !(d > min && d < max) {
+                    continue;
+                }
+                let r = rendered.depth.data()[i];
+                self.reference_pixels += 1;
+                if r > 0.0 {
+                    let e = (r - d).abs();
+                    self.surface_errors.push(e);
+                    if e <= self.tolerance_m {
+                        self.complete_pixels += 1;
+                    }
+                }
+                let t = truth_labels.data()[i];
+                if t == UNKNOWN_LABEL {
+                    continue;
+                }
+                truth.push(t);
+                fused.push(rendered.labels.data()[i]);
+                if let Some(p) = prediction {
+                    let px = ((x as u64 * p.width() as u64) / w as u64) as u32;
+                    let py = ((y as u64 * p.height() as u64) / h as u64) as u32;
+                    single.push(p.pixel(px, py)[0]);
+                }
+            }
+        }
+        self.map.add(&fused, &truth, UNKNOWN_LABEL)?;
+        if prediction.is_some() {
+            self.frame.add(&single, &truth, UNKNOWN_LABEL)?;
+            self.frames_with_predictions += 1;
+        }
+        Ok(())
+    }
+
+    /// The figures so far.
+    pub fn scores(&self) -> MapScores {
+        let mut errors = self.surface_errors.clone();
+        errors.sort_by(f32::total_cmp);
+        let mean = errors.iter().map(|&e| e as f64).sum::<f64>() / errors.len().max(1) as f64;
+        let median = errors.get(errors.len() / 2).copied().unwrap_or(0.0) as f64;
+        MapScores {
+            map: self.map.scores(),
+            frame: (self.frames_with_predictions > 0).then(|| self.frame.scores()),
+            surface_error_mean_m: mean,
+            surface_error_median_m: median,
+            completeness: self.complete_pixels as f64 / self.reference_pixels.max(1) as f64,
+            map_confusion: self.map.clone(),
+        }
+    }
+}

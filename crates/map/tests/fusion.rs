@@ -1,0 +1,54 @@
+//! Material fusion on the synthetic world: fusing view-dependent segmenter errors over keyframes beats the
+//! single frames, the calibrated rule is no worse than the plain product, quantised storage costs little.
+
+use std::sync::Arc;
+
+use matfusion_core::NUM_MATERIALS;
+use matfusion_eval::simulated::{simulated_probabilities, SimulatedSegmenterConfig};
+use matfusion_map::{FusionRule, MapConfig, MapEvaluation, SemanticMap, SemanticStorage};
+use matfusion_synth::{Preset, Sequence, SynthConfig, TextureLibrary, TextureSearch};
+
+#[test]
+fn fusion_beats_single_frames_on_a_synthetic_office() {
+    let library = TextureLibrary::load(&TextureSearch::default());
+    let config =
+        SynthConfig { preset: Preset::Office, seed: 41, frames: 60, width: 320, height: 240, ..Default::default() };
+    let sequence = Sequence::new(&config, &library).unwrap();
+    let camera = *sequence.camera();
+    let keyframes: Vec<_> = (0..config.frames).step_by(3).map(|i| (i, sequence.render(i))).collect();
+    let segmenter = SimulatedSegmenterConfig::default();
+    let predictions: Vec<_> = keyframes
+        .iter()
+        .map(|(i, f)| simulated_probabilities(&f.labels, NUM_MATERIALS, &segmenter, 100 + *i as u64).unwrap())
+        .collect();
+    let run = |rule: FusionRule, storage: SemanticStorage| {
+        let mut map_config = MapConfig { voxel_size: 0.02, ..MapConfig::default() };
+        map_config.fusion.rule = rule;
+        map_config.fusion.storage = storage;
+        let mut map = SemanticMap::new(map_config, NUM_MATERIALS).unwrap();
+        for ((i, frame), p) in keyframes.iter().zip(&predictions) {
+            let depth = Arc::new(frame.depth.map(|d| [d[0] as f32 / 5000.0]));
+            let colour = Arc::new(frame.colour.clone());
+            map.integrate_keyframe(*i, depth, colour, camera, frame.world_from_camera, Some(p)).unwrap();
+        }
+        let mut evaluation = MapEvaluation::new(NUM_MATERIALS, 0.05);
+        for ((i, frame), p) in keyframes.iter().zip(&predictions) {
+            let (labels, _) = p.argmax();
+            evaluation
+                .add_frame(&map, &camera, &frame.world_from_camera, &frame.labels, &frame.view.depth, Some(&labels), &format!("frame {i}"))
+                .unwrap();
+        }
+        evaluation.scores()
+    };
+    let calibrated = run(FusionRule::Calibrated, SemanticStorage::Full);
+    let plain = run(FusionRule::Plain, SemanticStorage::Full);
+    let quantised = run(FusionRule::Calibrated, SemanticStorage::Quantised);
+    let frame = calibrated.frame.unwrap();
+    eprintln!("frame {frame:?}\ncalibrated {:?}\nplain {:?}\nquantised {:?}", calibrated.map, plain.map, quantised.map);
+    eprintln!("surface error mean {} median {} completeness {}", calibrated.surface_error_mean_m, calibrated.surface_error_median_m, calibrated.completeness);
+    assert!(calibrated.map.mean_iou > frame.mean_iou + 0.1, "map {:?} frame {frame:?}", calibrated.map);
+    assert!(calibrated.map.pixel_accuracy > frame.pixel_accuracy + 0.1);
+    assert!(calibrated.map.mean_iou >= plain.map.mean_iou - 0.01, "plain {:?}", plain.map);
+    assert!((quantised.map.mean_iou - calibrated.map.mean_iou).abs() < 0.02, "quantised {:?}", quantised.map);
+    assert!(calibrated.completeness > 0.9 && calibrated.surface_error_median_m < 0.01);
+}
