@@ -26,6 +26,10 @@ enum Command {
     EvalSeg(commands::eval_seg::Args),
     /// RGB-D SLAM over a dataset folder: TUM trajectory out, ATE/RPE printed when the dataset has ground truth.
     Slam(commands::slam::Args),
+    /// Build the semantic 3D map of a dataset from known poses (TSDF + per-voxel Bayesian material fusion).
+    Map(commands::map::Args),
+    /// Score a map against a labelled dataset: ray-cast labels vs single frames, surface error, completeness.
+    EvalMap(commands::eval_map::Args),
     /// Dense-CRF mean-field inference on one image (pydensecrf conventions: unary (L, H, W) = −log p, labels (H, W)).
     Crf(commands::crf::Args),
     /// Render a synthetic indoor sequence (TUM folder with material labels), or MINC-style training patches.
@@ -52,6 +56,8 @@ fn main() -> ExitCode {
         Command::Synth(args) => commands::synth::run(&args),
         Command::Crf(args) => commands::crf::run(&args),
         Command::Slam(args) => commands::slam::run(&args),
+        Command::Map(args) => commands::map::run(&args),
+        Command::EvalMap(args) => commands::eval_map::run(&args),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

@@ -35,7 +35,7 @@ fn assert_one_line_error(out: &Output, needle: &str) {
 
 #[test]
 fn every_command_has_help() {
-    for command in ["info", "eval-traj", "eval-seg", "slam", "synth", "crf"] {
+    for command in ["info", "eval-traj", "eval-seg", "slam", "synth", "crf", "map", "eval-map"] {
         let out = matfusion(&[command, "--help"]);
         assert!(out.status.success());
         assert!(String::from_utf8_lossy(&out.stdout).contains("Usage: matfusion"));
@@ -357,4 +357,76 @@ fn slam_bad_input() {
     assert_one_line_error(&with_config("[icp]\nno_such_field = 1\n"), "no_such_field");
     assert_one_line_error(&with_config("[pyramid]\nmin_depth_m = 3.0\nmax_depth_m = 1.0\n"), "depth range");
     assert!(!out_path.exists(), "nothing written on failure");
+}
+
+#[test]
+fn map_and_eval_map_on_a_synthetic_room() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = dir.path().join("room");
+    let args = ["synth", "--seed", "8201", "--frames", "30", "--width", "160", "--height", "120"];
+    let result = matfusion(&[&args[..], &["--out", data.to_str().unwrap()]].concat());
+    assert!(result.status.success(), "{}", String::from_utf8_lossy(&result.stderr));
+    let out = dir.path().join("map");
+    let (data_s, out_s) = (data.to_str().unwrap(), out.to_str().unwrap());
+    let run = matfusion(&[
+        "map",
+        data_s,
+        "--out",
+        out_s,
+        "--semantics",
+        "simulated",
+        "--keyframe-every",
+        "3",
+        "--voxel-size",
+        "0.02",
+    ]);
+    let stdout = String::from_utf8_lossy(&run.stdout);
+    assert!(run.status.success(), "{}", String::from_utf8_lossy(&run.stderr));
+    assert_eq!(value(&stdout, "keyframes"), "10");
+    assert!(value(&stdout, "surface_area_m2").parse::<f64>().unwrap() > 1.0);
+    for file in [
+        "map.mfmap",
+        "map.ply",
+        "mesh.ply",
+        "mesh_materials.ply",
+        "materials.csv",
+        "legend.png",
+        "trajectory.txt",
+        "keyframes.txt",
+        "config.toml",
+    ] {
+        assert!(out.join(file).is_file(), "{file} missing");
+    }
+    let eval = matfusion(&["eval-map", out_s, data_s]);
+    let scores = String::from_utf8_lossy(&eval.stdout);
+    assert!(eval.status.success(), "{}", String::from_utf8_lossy(&eval.stderr));
+    let number = |key: &str| value(&scores, key).parse::<f64>().unwrap();
+    for key in [
+        "map_pixel_acc",
+        "map_mean_acc",
+        "map_mean_iou",
+        "map_fw_iou",
+        "frame_pixel_acc",
+        "frame_mean_acc",
+        "frame_mean_iou",
+        "frame_fw_iou",
+        "completeness",
+    ] {
+        assert!((0.0..=1.0).contains(&number(key)), "{key}");
+    }
+    assert!(number("map_pixel_acc") > number("frame_pixel_acc"), "{scores}");
+    assert!(number("surface_error_median_m") < 0.02, "{scores}");
+    assert_eq!(value(&scores, "depth_reference"), "clean render");
+    // Refusals are one line, and a failed run leaves no output folder.
+    let again = dir.path().join("again");
+    let again_s = again.to_str().unwrap();
+    assert_one_line_error(&matfusion(&["map", data_s, "--out", out_s]), "not empty");
+    assert_one_line_error(&matfusion(&["map", data_s, "--out", again_s, "--voxel-size", "0"]), "voxel_size");
+    assert_one_line_error(
+        &matfusion(&["map", data_s, "--out", again_s, "--trajectory", "/no/traj.txt"]),
+        "/no/traj.txt",
+    );
+    assert!(!again.exists());
+    std::fs::write(out.join("map.mfmap"), b"MFMAP\0v1 cut").unwrap();
+    assert_one_line_error(&matfusion(&["eval-map", out_s, data_s]), "map.mfmap");
 }

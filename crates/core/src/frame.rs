@@ -113,7 +113,11 @@ impl RgbdFrame {
         if self.camera.distortion.is_zero() {
             return self.clone();
         }
-        let map = UndistortMap::new(&self.camera);
+        self.undistorted_with(&UndistortMap::new(&self.camera))
+    }
+
+    /// [`Self::undistorted`] with a map built once for the camera (building it costs more than applying it).
+    pub fn undistorted_with(&self, map: &UndistortMap) -> RgbdFrame {
         RgbdFrame {
             colour: map.remap_colour(&self.colour),
             depth: DepthImage { raw: map.remap_depth(&self.depth.raw), scale: self.depth.scale },

@@ -81,7 +81,10 @@ pub fn simulated_probabilities(
     for y in 0..h {
         for x in 0..w {
             let i = (y * w + x) as usize;
-            let label = labels.pixel((x * factor + factor / 2).min(labels.width() - 1), (y * factor + factor / 2).min(labels.height() - 1))[0];
+            let label = labels.pixel(
+                (x * factor + factor / 2).min(labels.width() - 1),
+                (y * factor + factor / 2).min(labels.height() - 1),
+            )[0];
             if label != UNKNOWN_LABEL && (label as usize) < classes {
                 logits[label as usize * n + i] += config.true_logit;
             }

@@ -65,7 +65,10 @@ impl MapEvaluation {
         what: &str,
     ) -> Result<()> {
         let (w, h) = (camera.width, camera.height);
-        for (name, size) in [("labels", (truth_labels.width(), truth_labels.height())), ("depth", (truth_depth.width(), truth_depth.height()))] {
+        for (name, size) in [
+            ("labels", (truth_labels.width(), truth_labels.height())),
+            ("depth", (truth_depth.width(), truth_depth.height())),
+        ] {
             if size != (w, h) {
                 return Err(Error::Invalid(format!("{what}: {name} are {}x{}, camera {w}x{h}", size.0, size.1)));
             }

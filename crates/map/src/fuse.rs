@@ -39,8 +39,8 @@ impl SemanticCloud {
                 // The full-resolution pixel at the centre of this probability pixel.
                 let x = ((((px as f64 + 0.5) * w as f64 / pw as f64) - 0.5).round() as u32).min(w - 1);
                 let y = ((((py as f64 + 0.5) * h as f64 / ph as f64) - 0.5).round() as u32).min(h - 1);
-                let d = view.depth.data()[(y * w + x) as usize];
-                if !(d.is_finite() && d > min_depth && d < max_depth) {
+                let d = view.depth.raw.data()[(y * w + x) as usize] as f32 / view.depth.scale;
+                if !(d > min_depth && d < max_depth) {
                     continue;
                 }
                 let p = cam.unproject(&nalgebra::Point2::new(x as f64, y as f64), d as f64);

@@ -113,10 +113,12 @@ impl Hasher for CoordHasher {
 /// Hash map keyed by coordinates, with [`CoordHasher`].
 pub type CoordMap<K, V> = HashMap<K, V, BuildHasherDefault<CoordHasher>>;
 
-/// The blocks of a map: a dense arena (so integration can update disjoint blocks in parallel) and the hash index.
+/// The blocks of a map: an arena (so integration can update disjoint blocks in parallel) and the hash index. Blocks
+/// are boxed so that growing the arena moves pointers, not the map (a doubling copy of a 40 MB arena stalled
+/// integration for tens of milliseconds).
 #[derive(Debug, Clone, Default)]
 pub struct VoxelGrid {
-    blocks: Vec<Block>,
+    blocks: Vec<Box<Block>>,
     coords: Vec<BlockCoord>,
     index: CoordMap<BlockCoord, u32>,
 }
@@ -138,7 +140,7 @@ impl VoxelGrid {
             return i;
         }
         let i = self.blocks.len() as u32;
-        self.blocks.push(Block::default());
+        self.blocks.push(Box::default());
         self.coords.push(b);
         self.index.insert(b, i);
         i
@@ -153,7 +155,7 @@ impl VoxelGrid {
     /// Block `b`.
     #[inline]
     pub fn block(&self, b: &BlockCoord) -> Option<&Block> {
-        self.find(b).map(|i| &self.blocks[i as usize])
+        self.find(b).map(|i| &*self.blocks[i as usize])
     }
 
     /// The block at arena index `i`.
@@ -170,11 +172,11 @@ impl VoxelGrid {
 
     /// All blocks with their coordinates.
     pub fn iter(&self) -> impl Iterator<Item = (BlockCoord, &Block)> + '_ {
-        self.coords.iter().copied().zip(&self.blocks)
+        self.coords.iter().copied().zip(self.blocks.iter().map(|b| &**b))
     }
 
     /// The arena, mutable, with coordinates (for parallel updates of disjoint blocks).
-    pub fn arena_mut(&mut self) -> (&mut [Block], &[BlockCoord]) {
+    pub fn arena_mut(&mut self) -> (&mut [Box<Block>], &[BlockCoord]) {
         (&mut self.blocks, &self.coords)
     }
 
@@ -187,7 +189,7 @@ impl VoxelGrid {
 
     /// Bytes held by blocks and index (for memory figures).
     pub fn heap_bytes(&self) -> usize {
-        let blocks: usize = self.blocks.iter().map(Block::heap_bytes).sum();
+        let blocks: usize = self.blocks.iter().map(|b| b.heap_bytes()).sum::<usize>() + self.blocks.capacity() * 8;
         let index = self.index.capacity() * (std::mem::size_of::<(BlockCoord, u32)>() + 1);
         blocks + self.coords.capacity() * std::mem::size_of::<BlockCoord>() + index
     }
@@ -198,7 +200,7 @@ impl VoxelGrid {
             return false;
         }
         self.index.insert(b, self.blocks.len() as u32);
-        self.blocks.push(block);
+        self.blocks.push(Box::new(block));
         self.coords.push(b);
         true
     }

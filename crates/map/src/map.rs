@@ -4,7 +4,7 @@
 use std::sync::Arc;
 
 use matfusion_core::se3::rotation_angle;
-use matfusion_core::{ClassProbabilities, Error, Image, PinholeCamera, Pose, Result};
+use matfusion_core::{ClassProbabilities, DepthImage, Error, Image, PinholeCamera, Pose, Result};
 
 use crate::config::MapConfig;
 use crate::fuse::{fuse, FusionStats, SemanticCloud};
@@ -18,8 +18,8 @@ use crate::raycast::{raycast, RaycastImages};
 pub struct MapKeyframe {
     /// Caller's identifier (the tracker's keyframe id).
     pub id: usize,
-    /// Depth, metres, undistorted.
-    pub depth: Arc<Image<f32>>,
+    /// Depth, undistorted.
+    pub depth: Arc<DepthImage>,
     /// Colour, undistorted.
     pub colour: Arc<Image<u8>>,
     /// The camera (no distortion).
@@ -115,7 +115,7 @@ impl SemanticMap {
     pub fn integrate_keyframe(
         &mut self,
         id: usize,
-        depth: Arc<Image<f32>>,
+        depth: Arc<DepthImage>,
         colour: Arc<Image<u8>>,
         camera: PinholeCamera,
         world_from_camera: Pose,

@@ -27,7 +27,7 @@ fn fusion_beats_single_frames_on_a_synthetic_office() {
         map_config.fusion.storage = storage;
         let mut map = SemanticMap::new(map_config, NUM_MATERIALS).unwrap();
         for ((i, frame), p) in keyframes.iter().zip(&predictions) {
-            let depth = Arc::new(frame.depth.map(|d| [d[0] as f32 / 5000.0]));
+            let depth = Arc::new(matfusion_core::DepthImage::new(frame.depth.clone(), 5000.0).unwrap());
             let colour = Arc::new(frame.colour.clone());
             map.integrate_keyframe(*i, depth, colour, camera, frame.world_from_camera, Some(p)).unwrap();
         }
@@ -35,7 +35,15 @@ fn fusion_beats_single_frames_on_a_synthetic_office() {
         for ((i, frame), p) in keyframes.iter().zip(&predictions) {
             let (labels, _) = p.argmax();
             evaluation
-                .add_frame(&map, &camera, &frame.world_from_camera, &frame.labels, &frame.view.depth, Some(&labels), &format!("frame {i}"))
+                .add_frame(
+                    &map,
+                    &camera,
+                    &frame.world_from_camera,
+                    &frame.labels,
+                    &frame.view.depth,
+                    Some(&labels),
+                    &format!("frame {i}"),
+                )
                 .unwrap();
         }
         evaluation.scores()
@@ -45,7 +53,10 @@ fn fusion_beats_single_frames_on_a_synthetic_office() {
     let quantised = run(FusionRule::Calibrated, SemanticStorage::Quantised);
     let frame = calibrated.frame.unwrap();
     eprintln!("frame {frame:?}\ncalibrated {:?}\nplain {:?}\nquantised {:?}", calibrated.map, plain.map, quantised.map);
-    eprintln!("surface error mean {} median {} completeness {}", calibrated.surface_error_mean_m, calibrated.surface_error_median_m, calibrated.completeness);
+    eprintln!(
+        "surface error mean {} median {} completeness {}",
+        calibrated.surface_error_mean_m, calibrated.surface_error_median_m, calibrated.completeness
+    );
     assert!(calibrated.map.mean_iou > frame.mean_iou + 0.1, "map {:?} frame {frame:?}", calibrated.map);
     assert!(calibrated.map.pixel_accuracy > frame.pixel_accuracy + 0.1);
     assert!(calibrated.map.mean_iou >= plain.map.mean_iou - 0.01, "plain {:?}", plain.map);

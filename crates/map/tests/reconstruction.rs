@@ -45,14 +45,16 @@ fn a_box_is_reconstructed_within_half_a_voxel() {
     let map = map_of(&scene, voxel);
     let cam = camera();
     let pose = views()[2];
-    let (truth, _) = scene.render(&cam, &pose);
+    let (truth, _) = scene.render_metres(&cam, &pose);
     let rendered = map.raycast(&cam, &pose);
     let (mut errors, mut missing) = (Vec::new(), 0);
     for y in 2..cam.height - 2 {
         for x in 2..cam.width - 2 {
             // Pixels beside a depth discontinuity are ambiguous at any resolution: skip them.
-            let d = |dx: i32, dy: i32| truth.data()[((y as i32 + dy) as u32 * cam.width + (x as i32 + dx) as u32) as usize];
-            let near_edge = [(-2, 0), (2, 0), (0, -2), (0, 2)].iter().any(|&(dx, dy)| (d(dx, dy) - d(0, 0)).abs() > 0.05);
+            let d =
+                |dx: i32, dy: i32| truth.data()[((y as i32 + dy) as u32 * cam.width + (x as i32 + dx) as u32) as usize];
+            let near_edge =
+                [(-2, 0), (2, 0), (0, -2), (0, 2)].iter().any(|&(dx, dy)| (d(dx, dy) - d(0, 0)).abs() > 0.05);
             let (t, r) = (d(0, 0), rendered.depth.data()[(y * cam.width + x) as usize]);
             if t > 0.0 && !near_edge {
                 match r > 0.0 {
@@ -160,7 +162,7 @@ fn bad_input_is_an_error_not_a_panic() {
     let cam = camera();
     let mut map = SemanticMap::new(MapConfig::default(), 23).unwrap();
     let (depth, colour) = Scene::wall(1.5).render(&cam, &views()[0]);
-    let small = Image::filled(10, 10, 1, 1.0f32);
+    let small = matfusion_core::DepthImage::new(Image::filled(10, 10, 1, 5000u16), 5000.0).unwrap();
     let view = DepthView { depth: &small, colour: &colour, camera: &cam, world_from_camera: &views()[0] };
     assert!(map.integrate_frame(&view, "frame 12").unwrap_err().to_string().contains("frame 12"));
     let (d, c) = shared((depth, colour));
@@ -168,10 +170,14 @@ fn bad_input_is_an_error_not_a_panic() {
     let err = map.integrate_keyframe(3, d.clone(), c.clone(), cam, views()[0], Some(&wrong_classes)).unwrap_err();
     assert!(err.to_string().contains("keyframe 3"), "{err}");
     assert!(map.grid().is_empty(), "a failed call left blocks behind");
-    // Empty and NaN depth integrate nothing.
-    let nan = Image::filled(cam.width, cam.height, 1, f32::NAN);
-    let view = DepthView { depth: &nan, colour: &c, camera: &cam, world_from_camera: &views()[0] };
-    assert_eq!(map.integrate_frame(&view, "nan").unwrap().voxels_updated, 0);
+    // Empty depth integrates nothing; a NaN pose is an error.
+    let empty = matfusion_core::DepthImage::new(Image::filled(cam.width, cam.height, 1, 0u16), 5000.0).unwrap();
+    let view = DepthView { depth: &empty, colour: &c, camera: &cam, world_from_camera: &views()[0] };
+    assert_eq!(map.integrate_frame(&view, "empty").unwrap().voxels_updated, 0);
+    let mut nan_pose = views()[0];
+    nan_pose.translation.vector.x = f64::NAN;
+    let view = DepthView { depth: &d, colour: &c, camera: &cam, world_from_camera: &nan_pose };
+    assert!(map.integrate_frame(&view, "frame 5").unwrap_err().to_string().contains("frame 5: pose"));
     assert!(MapConfig { voxel_size: 0.0, ..MapConfig::default() }.validate().is_err());
     assert!(SemanticMap::new(MapConfig::default(), 0).is_err());
 }

@@ -5,7 +5,7 @@ use std::sync::Arc;
 
 use nalgebra::{Point2, Point3, Translation3, UnitQuaternion, Vector3};
 
-use matfusion_core::{Image, PinholeCamera, Pose};
+use matfusion_core::{DepthImage, Image, PinholeCamera, Pose};
 
 /// A 160×120 camera (fast tests) with a 60° horizontal field of view.
 pub fn camera() -> PinholeCamera {
@@ -49,8 +49,16 @@ impl Scene {
         s
     }
 
-    /// Depth along the optical axis (0 = nothing hit) and a colour that encodes which box was hit.
-    pub fn render(&self, camera: &PinholeCamera, world_from_camera: &Pose) -> (Image<f32>, Image<u8>) {
+    /// Depth along the optical axis (0 = nothing hit) as a sensor gives it (5000 units per metre) and a colour that
+    /// encodes which box was hit.
+    pub fn render(&self, camera: &PinholeCamera, world_from_camera: &Pose) -> (DepthImage, Image<u8>) {
+        let (metres, colour) = self.render_metres(camera, world_from_camera);
+        let raw = metres.map(|d| [(d[0] * 5000.0).round() as u16]);
+        (DepthImage::new(raw, 5000.0).expect("one channel"), colour)
+    }
+
+    /// Depth in metres and the colour.
+    pub fn render_metres(&self, camera: &PinholeCamera, world_from_camera: &Pose) -> (Image<f32>, Image<u8>) {
         let (w, h) = (camera.width, camera.height);
         let mut depth = Image::filled(w, h, 1, 0.0f32);
         let mut colour = Image::filled(w, h, 3, 0u8);
@@ -101,7 +109,7 @@ pub fn views() -> Vec<Pose> {
 }
 
 /// Images behind `Arc`s, as keyframes keep them.
-pub fn shared(images: (Image<f32>, Image<u8>)) -> (Arc<Image<f32>>, Arc<Image<u8>>) {
+pub fn shared(images: (DepthImage, Image<u8>)) -> (Arc<DepthImage>, Arc<Image<u8>>) {
     (Arc::new(images.0), Arc::new(images.1))
 }
 
