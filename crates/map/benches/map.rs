@@ -46,8 +46,10 @@ fn open3d(dir: &Path, voxel: f32, backend: &str, threads: usize) -> Option<Vec<(
     let venv = std::env::var("BENCH_VENV")
         .map(PathBuf::from)
         .unwrap_or_else(|_| PathBuf::from(std::env::var("HOME").unwrap_or_default()).join(".cache/matfusion-bench"));
+    // open3d 0.20.0's legacy ScalableTSDFVolume returns empty meshes: the legacy backend runs in 0.19.0's venv.
+    let python = venv.join(if backend == "legacy" { "venv_o3d019/bin/python" } else { "venv/bin/python" });
     let out = std::env::temp_dir().join(format!("matfusion-o3d-tsdf-{}.ply", std::process::id()));
-    let run = Command::new(venv.join("venv/bin/python"))
+    let run = Command::new(python)
         .arg(shared().join("bench/o3d_tsdf.py"))
         .arg(dir)
         .arg(dir.join("groundtruth.txt"))
@@ -219,7 +221,11 @@ fn fusion_run(seed: u64, preset: Preset, frames: usize) {
             m.pixel_accuracy, m.mean_accuracy, m.mean_iou, m.frequency_weighted_iou
         );
         println!(
-            "{prefix}_map_{name}_ms_per_keyframe: {:.1} grid_mb {:.1}",
+            "{prefix}_map_{name}_confidence: mean {:.4} vs accuracy {:.4} on pixels with a map label",
+            s.map_mean_confidence, s.map_labelled_accuracy
+        );
+        println!(
+            "{prefix}_map_{name}_ms_per_keyframe (TSDF + material fusion): {:.1} grid_mb {:.1}",
             fuse_ms / keyframes.len() as f64,
             map.grid_bytes() as f64 / 1e6
         );

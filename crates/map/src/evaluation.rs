@@ -17,6 +17,10 @@ pub struct MapEvaluation {
     reference_pixels: u64,
     complete_pixels: u64,
     tolerance_m: f32,
+    /// Sum of the map's label confidence, and of its correctness, over scored pixels with a map label.
+    confidence_sum: f64,
+    correct_sum: f64,
+    labelled_pixels: u64,
 }
 
 /// The figures of [`MapEvaluation`].
@@ -32,6 +36,11 @@ pub struct MapScores {
     pub surface_error_median_m: f64,
     /// Fraction of pixels with true depth where the map has a surface within the tolerance.
     pub completeness: f64,
+    /// Mean probability the map gives its labels, over scored pixels with a map label; compared with
+    /// [`Self::map_labelled_accuracy`] it shows over-confidence (Fusion++'s point about the plain product).
+    pub map_mean_confidence: f64,
+    /// Accuracy over the same pixels.
+    pub map_labelled_accuracy: f64,
     /// Confusion matrix of the map labels.
     pub map_confusion: ConfusionMatrix,
 }
@@ -48,6 +57,9 @@ impl MapEvaluation {
             reference_pixels: 0,
             complete_pixels: 0,
             tolerance_m,
+            confidence_sum: 0.0,
+            correct_sum: 0.0,
+            labelled_pixels: 0,
         }
     }
 
@@ -99,7 +111,13 @@ impl MapEvaluation {
                     continue;
                 }
                 truth.push(t);
-                fused.push(rendered.labels.data()[i]);
+                let label = rendered.labels.data()[i];
+                fused.push(label);
+                if label != UNKNOWN_LABEL {
+                    self.confidence_sum += rendered.confidence.data()[i] as f64;
+                    self.correct_sum += (label == t) as u8 as f64;
+                    self.labelled_pixels += 1;
+                }
                 if let Some(p) = prediction {
                     let px = ((x as u64 * p.width() as u64) / w as u64) as u32;
                     let py = ((y as u64 * p.height() as u64) / h as u64) as u32;
@@ -127,6 +145,8 @@ impl MapEvaluation {
             surface_error_mean_m: mean,
             surface_error_median_m: median,
             completeness: self.complete_pixels as f64 / self.reference_pixels.max(1) as f64,
+            map_mean_confidence: self.confidence_sum / self.labelled_pixels.max(1) as f64,
+            map_labelled_accuracy: self.correct_sum / self.labelled_pixels.max(1) as f64,
             map_confusion: self.map.clone(),
         }
     }

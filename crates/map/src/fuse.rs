@@ -10,7 +10,7 @@ use matfusion_core::{ClassProbabilities, Error, Result};
 use crate::config::FusionConfig;
 use crate::grid::{split_voxel, VoxelGrid};
 use crate::integrate::DepthView;
-use crate::semantics::{contribution, BlockSemantics};
+use crate::semantics::{contribution_into, BlockSemantics};
 
 /// A keyframe's semantic point cloud in its camera frame: one point per probability pixel with valid depth.
 #[derive(Debug, Clone, Default, PartialEq)]
@@ -127,6 +127,7 @@ pub fn fuse(
             let (_, start, end) = ranges[range_of[b]];
             let semantics = block.semantics.get_or_insert_with(|| Box::new(BlockSemantics::new(l, storage)));
             let mut mean = vec![0.0f32; l];
+            let mut factor = vec![0.0f32; l];
             let mut voxels = 0;
             let mut s = start;
             while s < end {
@@ -140,7 +141,8 @@ pub fn fuse(
                 }
                 let n = (e - s) as f32;
                 mean.iter_mut().for_each(|m| *m /= n);
-                semantics.apply(voxel as usize, &contribution(&mean, config), sign);
+                contribution_into(&mean, config, &mut factor);
+                semantics.apply(voxel as usize, &factor, sign);
                 voxels += 1;
                 s = e;
             }

@@ -91,7 +91,7 @@ fn allocation_stride(config: &MapConfig, camera: &PinholeCamera) -> usize {
     }
     let footprint = config.max_depth as f64 / camera.fx.min(camera.fy);
     let half_block = 0.5 * BLOCK_SIDE as f64 * config.voxel_size as f64;
-    ((half_block / footprint).floor() as usize).clamp(1, 4)
+    ((half_block / footprint).floor() as usize).clamp(1, 8)
 }
 
 /// Packs block coordinates (each within ±2²⁰) into one integer, so allocation can sort and deduplicate instead of
@@ -206,12 +206,14 @@ pub fn integrate(grid: &mut VoxelGrid, config: &MapConfig, view: &DepthView, sig
     let inv_tau = 1.0 / tau;
     const ROW: usize = BLOCK_SIDE as usize;
     let (blocks, block_coords) = grid.arena_mut();
-    let updated: usize = blocks
+    // The touched blocks gathered first: they cluster in the arena, and splitting the whole arena by index would
+    // give one thread most of the work.
+    let mut work: Vec<(&mut Box<crate::grid::Block>, &BlockCoord)> =
+        blocks.iter_mut().zip(block_coords).enumerate().filter(|(i, _)| mask[*i]).map(|(_, pair)| pair).collect();
+    let updated: usize = work
         .par_iter_mut()
-        .zip(block_coords.par_iter())
-        .enumerate()
-        .filter(|(i, _)| mask[*i])
-        .map(|(_, (block, b))| {
+        .with_min_len(8)
+        .map(|(block, b)| {
             let origin = Point3::new(
                 (b[0] * BLOCK_SIDE) as f32 + 0.5,
                 (b[1] * BLOCK_SIDE) as f32 + 0.5,

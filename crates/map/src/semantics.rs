@@ -115,11 +115,30 @@ impl BlockSemantics {
         Some(logs)
     }
 
-    /// Most probable class of voxel `i` and its probability.
+    /// Most probable class of voxel `i` and its probability (no allocation: ray casting and meshing call this for
+    /// every neighbour of every hit).
     pub fn best(&self, i: usize) -> Option<(u8, f32)> {
-        let logs = self.log_probabilities(i)?;
-        let (c, &l) = logs.iter().enumerate().fold((0, &f32::NEG_INFINITY), |a, b| if b.1 > a.1 { b } else { a });
-        Some((c as u8, l.exp()))
+        if !self.has(i) {
+            return None;
+        }
+        let (s, l) = (self.slot[i] as usize, self.classes);
+        let best_of = |values: &mut dyn Iterator<Item = f32>| {
+            let mut best = (0usize, f32::NEG_INFINITY);
+            let mut logs = [0.0f32; 256];
+            for (c, v) in values.enumerate() {
+                logs[c] = v;
+                if v > best.1 {
+                    best = (c, v);
+                }
+            }
+            // p(best) = 1 / Σ exp(x_c − x_best).
+            let sum: f32 = logs[..l].iter().map(|&x| (x - best.1).exp()).sum();
+            (best.0 as u8, 1.0 / sum)
+        };
+        Some(match &self.values {
+            Values::Full(v) => best_of(&mut v[s * l..(s + 1) * l].iter().copied()),
+            Values::Quantised(v) => best_of(&mut v[s * l..(s + 1) * l].iter().map(|&q| -(q as f32) * QUANTUM)),
+        })
     }
 
     /// Adds (`sign` = 1) or removes (`sign` = −1) one observation `contribution` (log-likelihoods from
@@ -148,15 +167,14 @@ impl BlockSemantics {
                 }
             }
             Values::Quantised(v) => {
-                let mut logs: Vec<f32> = v[s * l..(s + 1) * l]
-                    .iter()
-                    .zip(contribution)
-                    .map(|(&q, &c)| -(q as f32) * QUANTUM + sign * c)
-                    .collect();
-                let max = logs.iter().copied().fold(f32::NEG_INFINITY, f32::max);
-                logs.iter_mut().for_each(|x| *x -= max);
-                for (q, &x) in v[s * l..(s + 1) * l].iter_mut().zip(&logs) {
-                    *q = (-x / QUANTUM).round().clamp(0.0, 255.0) as u8;
+                // At most 255 classes (checked by the map): a stack buffer instead of an allocation per update.
+                let mut logs = [0.0f32; 256];
+                for ((x, &q), &c) in logs.iter_mut().zip(&v[s * l..(s + 1) * l]).zip(contribution) {
+                    *x = -(q as f32) * QUANTUM + sign * c;
+                }
+                let max = logs[..l].iter().copied().fold(f32::NEG_INFINITY, f32::max);
+                for (q, &x) in v[s * l..(s + 1) * l].iter_mut().zip(&logs[..l]) {
+                    *q = (-(x - max) / QUANTUM).round().clamp(0.0, 255.0) as u8;
                 }
             }
         }
@@ -209,15 +227,25 @@ pub fn normalise_logs(logs: &mut [f32]) {
 /// The log-likelihood factor one keyframe contributes to a voxel, from the mean of its pixel probabilities in
 /// that voxel, by `config.rule`.
 pub fn contribution(mean_probabilities: &[f32], config: &FusionConfig) -> Vec<f32> {
+    let mut out = vec![0.0; mean_probabilities.len()];
+    contribution_into(mean_probabilities, config, &mut out);
+    out
+}
+
+/// [`contribution`] into a caller's buffer (fusion runs it once per voxel and keyframe).
+pub fn contribution_into(mean_probabilities: &[f32], config: &FusionConfig, out: &mut [f32]) {
     match config.rule {
-        FusionRule::Plain => mean_probabilities.iter().map(|&p| p.max(PLAIN_MIN_PROBABILITY).ln()).collect(),
+        FusionRule::Plain => {
+            for (o, &p) in out.iter_mut().zip(mean_probabilities) {
+                *o = p.max(PLAIN_MIN_PROBABILITY).ln();
+            }
+        }
         FusionRule::Calibrated => {
             // Floor, renormalise, temper: p' = (max(p, ε) / Σ)^α.
             let sum: f32 = mean_probabilities.iter().map(|&p| p.max(config.floor)).sum();
-            mean_probabilities
-                .iter()
-                .map(|&p| config.exponent * (p.max(config.floor).max(PLAIN_MIN_PROBABILITY) / sum).ln())
-                .collect()
+            for (o, &p) in out.iter_mut().zip(mean_probabilities) {
+                *o = config.exponent * (p.max(config.floor).max(PLAIN_MIN_PROBABILITY) / sum).ln();
+            }
         }
     }
 }

@@ -1,11 +1,12 @@
 //! Material fusion on the synthetic world: fusing view-dependent segmenter errors over keyframes beats the
-//! single frames, the calibrated rule is no worse than the plain product, quantised storage costs little.
+//! single frames, the calibrated rule is as accurate as the plain product and less over-confident, quantised storage
+//! costs little, the voxel CRF adds to it.
 
 use std::sync::Arc;
 
 use matfusion_core::NUM_MATERIALS;
 use matfusion_eval::simulated::{simulated_probabilities, SimulatedSegmenterConfig};
-use matfusion_map::{FusionRule, MapConfig, MapEvaluation, SemanticMap, SemanticStorage};
+use matfusion_map::{regularise, FusionRule, MapConfig, MapCrfConfig, MapEvaluation, SemanticMap, SemanticStorage};
 use matfusion_synth::{Preset, Sequence, SynthConfig, TextureLibrary, TextureSearch};
 
 #[test]
@@ -21,7 +22,7 @@ fn fusion_beats_single_frames_on_a_synthetic_office() {
         .iter()
         .map(|(i, f)| simulated_probabilities(&f.labels, NUM_MATERIALS, &segmenter, 100 + *i as u64).unwrap())
         .collect();
-    let run = |rule: FusionRule, storage: SemanticStorage| {
+    let run = |rule: FusionRule, storage: SemanticStorage, crf: bool| {
         let mut map_config = MapConfig { voxel_size: 0.02, ..MapConfig::default() };
         map_config.fusion.rule = rule;
         map_config.fusion.storage = storage;
@@ -30,6 +31,9 @@ fn fusion_beats_single_frames_on_a_synthetic_office() {
             let depth = Arc::new(matfusion_core::DepthImage::new(frame.depth.clone(), 5000.0).unwrap());
             let colour = Arc::new(frame.colour.clone());
             map.integrate_keyframe(*i, depth, colour, camera, frame.world_from_camera, Some(p)).unwrap();
+        }
+        if crf {
+            assert!(regularise(&mut map, &MapCrfConfig::default()).unwrap() > 1000);
         }
         let mut evaluation = MapEvaluation::new(NUM_MATERIALS, 0.05);
         for ((i, frame), p) in keyframes.iter().zip(&predictions) {
@@ -48,9 +52,10 @@ fn fusion_beats_single_frames_on_a_synthetic_office() {
         }
         evaluation.scores()
     };
-    let calibrated = run(FusionRule::Calibrated, SemanticStorage::Full);
-    let plain = run(FusionRule::Plain, SemanticStorage::Full);
-    let quantised = run(FusionRule::Calibrated, SemanticStorage::Quantised);
+    let calibrated = run(FusionRule::Calibrated, SemanticStorage::Full, false);
+    let plain = run(FusionRule::Plain, SemanticStorage::Full, false);
+    let quantised = run(FusionRule::Calibrated, SemanticStorage::Quantised, false);
+    let regularised = run(FusionRule::Calibrated, SemanticStorage::Full, true);
     let frame = calibrated.frame.unwrap();
     eprintln!("frame {frame:?}\ncalibrated {:?}\nplain {:?}\nquantised {:?}", calibrated.map, plain.map, quantised.map);
     eprintln!(
@@ -61,5 +66,9 @@ fn fusion_beats_single_frames_on_a_synthetic_office() {
     assert!(calibrated.map.pixel_accuracy > frame.pixel_accuracy + 0.1);
     assert!(calibrated.map.mean_iou >= plain.map.mean_iou - 0.01, "plain {:?}", plain.map);
     assert!((quantised.map.mean_iou - calibrated.map.mean_iou).abs() < 0.02, "quantised {:?}", quantised.map);
+    // The plain product is over-confident: its confidence exceeds its accuracy by more than the calibrated rule's.
+    let over = |s: &matfusion_map::MapScores| s.map_mean_confidence - s.map_labelled_accuracy;
+    assert!(over(&plain) > over(&calibrated), "plain {} calibrated {}", over(&plain), over(&calibrated));
+    assert!(regularised.map.mean_iou > calibrated.map.mean_iou, "map CRF {:?}", regularised.map);
     assert!(calibrated.completeness > 0.9 && calibrated.surface_error_median_m < 0.01);
 }

@@ -54,7 +54,7 @@ pub fn run(args: &Args) -> Result<()> {
     anyhow::ensure!(dataset.has_labels(), "{}: no label images", args.dataset.display());
     // A synthetic dataset is re-rendered for clean depth; otherwise the sensor's depth is the reference.
     let scene = args.dataset.join("scene.toml");
-    let library = TextureLibrary::load(&TextureSearch::none());
+    let library = TextureLibrary::load(&TextureSearch::default());
     let synth_config = scene.exists().then(|| read_scene_config(&scene)).transpose()?;
     let sequence = synth_config.as_ref().map(|c| Sequence::new(c, &library)).transpose()?;
     let mut evaluation = MapEvaluation::new(NUM_MATERIALS, args.tolerance);
@@ -80,6 +80,8 @@ pub fn run(args: &Args) -> Result<()> {
     if let Some(frame) = &scores.frame {
         print_scores("frame", frame);
     }
+    println!("map_mean_confidence: {:.4}", scores.map_mean_confidence);
+    println!("map_labelled_accuracy: {:.4}", scores.map_labelled_accuracy);
     println!("surface_error_mean_m: {:.5}", scores.surface_error_mean_m);
     println!("surface_error_median_m: {:.5}", scores.surface_error_median_m);
     println!("completeness: {:.4}", scores.completeness);
