@@ -16,7 +16,8 @@ use matfusion_core::{Image, PinholeCamera, Pose, NUM_MATERIALS};
 use matfusion_eval::simulated::{simulated_probabilities, SimulatedSegmenterConfig};
 use matfusion_io::{open_dataset, DatasetConfig};
 use matfusion_map::{
-    regularise, DepthView, FusionRule, MapConfig, MapCrfConfig, MapEvaluation, MapScores, SemanticMap, SemanticStorage,
+    regularise, DepthView, FusionRule, MapConfig, MapCrfConfig, MapEvaluation, MapScores, ScoredFrame, SemanticMap,
+    SemanticStorage,
 };
 use matfusion_synth::{Preset, Sequence, SynthConfig, TextureLibrary, TextureSearch};
 
@@ -171,11 +172,13 @@ fn fusion_run(seed: u64, preset: Preset, frames: usize) {
             evaluation
                 .add_frame(
                     map,
-                    &camera,
-                    &f.world_from_camera,
-                    &f.labels,
-                    &f.view.depth,
-                    Some(&labels),
+                    &ScoredFrame {
+                        camera: &camera,
+                        world_from_camera: &f.world_from_camera,
+                        truth_labels: &f.labels,
+                        truth_depth: &f.view.depth,
+                        prediction: Some(&labels),
+                    },
                     &format!("frame {i}"),
                 )
                 .expect("scores");

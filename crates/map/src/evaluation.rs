@@ -7,6 +7,22 @@ use matfusion_eval::{ConfusionMatrix, SegmentationScores};
 
 use crate::map::SemanticMap;
 
+/// One frame to score: pixels count where the true label is a class and the true depth is within the map's
+/// range.
+#[derive(Debug, Clone, Copy)]
+pub struct ScoredFrame<'a> {
+    /// The camera (distortion ignored).
+    pub camera: &'a PinholeCamera,
+    /// The pose the map was built with for this frame.
+    pub world_from_camera: &'a Pose,
+    /// Ground-truth labels.
+    pub truth_labels: &'a Image<u8>,
+    /// Ground-truth depth, metres.
+    pub truth_depth: &'a Image<f32>,
+    /// The segmenter's own label image of this frame (any size, sampled by nearest neighbour).
+    pub prediction: Option<&'a Image<u8>>,
+}
+
 /// Accumulates scores over frames.
 #[derive(Debug, Clone)]
 pub struct MapEvaluation {
@@ -63,19 +79,9 @@ impl MapEvaluation {
         }
     }
 
-    /// Scores one frame seen from `world_from_camera` (the pose the map was built with). Pixels count where the
-    /// true label is a class and the true depth is within the map's range; `prediction` (any size, sampled by
-    /// nearest neighbour) is the segmenter's own label image of this frame. `what` names the frame in errors.
-    pub fn add_frame(
-        &mut self,
-        map: &SemanticMap,
-        camera: &PinholeCamera,
-        world_from_camera: &Pose,
-        truth_labels: &Image<u8>,
-        truth_depth: &Image<f32>,
-        prediction: Option<&Image<u8>>,
-        what: &str,
-    ) -> Result<()> {
+    /// Scores one frame (see [`ScoredFrame`]); `what` names the frame in errors.
+    pub fn add_frame(&mut self, map: &SemanticMap, frame: &ScoredFrame, what: &str) -> Result<()> {
+        let ScoredFrame { camera, world_from_camera, truth_labels, truth_depth, prediction } = *frame;
         let (w, h) = (camera.width, camera.height);
         for (name, size) in [
             ("labels", (truth_labels.width(), truth_labels.height())),

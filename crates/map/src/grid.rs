@@ -118,6 +118,8 @@ pub type CoordMap<K, V> = HashMap<K, V, BuildHasherDefault<CoordHasher>>;
 /// integration for tens of milliseconds).
 #[derive(Debug, Clone, Default)]
 pub struct VoxelGrid {
+    // Boxed on purpose (see above): clippy's vec_box assumes small elements.
+    #[allow(clippy::vec_box)]
     blocks: Vec<Box<Block>>,
     coords: Vec<BlockCoord>,
     index: CoordMap<BlockCoord, u32>,

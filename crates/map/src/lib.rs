@@ -23,7 +23,7 @@ pub mod store;
 
 pub use config::{FusionConfig, FusionRule, MapConfig, ReintegrationConfig, SemanticStorage};
 pub use crf3d::{regularise, MapCrfConfig};
-pub use evaluation::{MapEvaluation, MapScores};
+pub use evaluation::{MapEvaluation, MapScores, ScoredFrame};
 pub use export::{
     material_areas, surface_points, write_areas_csv, write_labelled_mesh, write_legend_png, MeshColouring,
 };

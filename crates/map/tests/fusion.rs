@@ -6,7 +6,9 @@ use std::sync::Arc;
 
 use matfusion_core::NUM_MATERIALS;
 use matfusion_eval::simulated::{simulated_probabilities, SimulatedSegmenterConfig};
-use matfusion_map::{regularise, FusionRule, MapConfig, MapCrfConfig, MapEvaluation, SemanticMap, SemanticStorage};
+use matfusion_map::{
+    regularise, FusionRule, MapConfig, MapCrfConfig, MapEvaluation, ScoredFrame, SemanticMap, SemanticStorage,
+};
 use matfusion_synth::{Preset, Sequence, SynthConfig, TextureLibrary, TextureSearch};
 
 #[test]
@@ -41,11 +43,13 @@ fn fusion_beats_single_frames_on_a_synthetic_office() {
             evaluation
                 .add_frame(
                     &map,
-                    &camera,
-                    &frame.world_from_camera,
-                    &frame.labels,
-                    &frame.view.depth,
-                    Some(&labels),
+                    &ScoredFrame {
+                        camera: &camera,
+                        world_from_camera: &frame.world_from_camera,
+                        truth_labels: &frame.labels,
+                        truth_depth: &frame.view.depth,
+                        prediction: Some(&labels),
+                    },
                     &format!("frame {i}"),
                 )
                 .unwrap();

@@ -8,7 +8,7 @@ use matfusion_core::{Error, NUM_MATERIALS};
 use matfusion_eval::SegmentationScores;
 use matfusion_io::labels::read_label_png;
 use matfusion_io::{open_dataset, read_tum_trajectory, DatasetConfig};
-use matfusion_map::{read_map, MapEvaluation};
+use matfusion_map::{read_map, MapEvaluation, ScoredFrame};
 use matfusion_synth::sequence::read_scene_config;
 use matfusion_synth::{Sequence, TextureLibrary, TextureSearch};
 
@@ -72,7 +72,14 @@ pub fn run(args: &Args) -> Result<()> {
             Some(s) => s.render(*index).view.depth,
             None => frame.depth.to_metres(),
         };
-        evaluation.add_frame(&map, &frame.camera, &pose, labels, &depth, Some(&prediction), &what)?;
+        let scored = ScoredFrame {
+            camera: &frame.camera,
+            world_from_camera: &pose,
+            truth_labels: labels,
+            truth_depth: &depth,
+            prediction: Some(&prediction),
+        };
+        evaluation.add_frame(&map, &scored, &what)?;
     }
     bar.finish_and_clear();
     let scores = evaluation.scores();
