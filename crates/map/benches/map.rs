@@ -2,7 +2,7 @@
 //! - `tsdf`: integration ms/frame and memory at 640×480 on TUM fr1/rpy head with ground-truth poses, 1/2/4 cm voxels,
 //!   1 and 2 threads, side by side with Open3D's TSDF integration on the same frames and poses (same run).
 //! - `fusion`: 3D vs 2D material scores on unseen synthetic rooms with the simulated segmenter: plain vs calibrated
-//!   Bayes, full vs quantised storage, with and without the voxel CRF.
+//!   Bayes (floor only, and tempered with α = 0.5), full vs quantised storage, with and without the voxel CRF.
 //!
 //! `MAP_BENCH=tsdf,fusion` picks parts; `MAP_BENCH_VOXELS=0.01,0.02,0.04` the voxel sizes; `MAP_BENCH_PEER=0` skips Open3D; `MAP_BENCH_FRAMES` (default 150) and
 //! `MAP_BENCH_SEEDS` (default 8101,8102) set the synthetic runs.
@@ -187,13 +187,15 @@ fn fusion_run(seed: u64, preset: Preset, frames: usize) {
     };
     let prefix = format!("fusion_{}_s{seed}", preset.name());
     let mut printed_frame = false;
-    for (name, rule, storage) in [
-        ("plain", FusionRule::Plain, SemanticStorage::Full),
-        ("calibrated", FusionRule::Calibrated, SemanticStorage::Full),
-        ("calibrated_quantised", FusionRule::Calibrated, SemanticStorage::Quantised),
+    for (name, rule, exponent, storage) in [
+        ("plain", FusionRule::Plain, 1.0, SemanticStorage::Full),
+        ("calibrated", FusionRule::Calibrated, 1.0, SemanticStorage::Full),
+        ("calibrated_alpha0.5", FusionRule::Calibrated, 0.5, SemanticStorage::Full),
+        ("calibrated_quantised", FusionRule::Calibrated, 1.0, SemanticStorage::Quantised),
     ] {
         let mut map_config = MapConfig { voxel_size: 0.01, ..MapConfig::default() };
         map_config.fusion.rule = rule;
+        map_config.fusion.exponent = exponent;
         map_config.fusion.storage = storage;
         let mut map = SemanticMap::new(map_config, NUM_MATERIALS).expect("map");
         let mut fuse_ms = 0.0;

@@ -55,8 +55,8 @@ pub enum FusionRule {
     /// The seed's eq. 4: P(l | I₁..k) ∝ P(l | I₁..k₋₁) · P(l | Iₖ), one factor per keyframe and voxel (the mean
     /// of the keyframe's pixel probabilities in that voxel). Over-confident: views of a voxel are not independent.
     Plain,
-    /// Each keyframe's factor tempered, P(l | Iₖ)^α with probabilities floored at `floor` first, so that one
-    /// confident mistake cannot veto a class and repeated correlated views do not saturate the distribution.
+    /// Each keyframe's factor floored and tempered, (max(P(l | Iₖ), `floor`) / Σ)^α: the floor keeps one confident
+    /// mistake from vetoing a class; α < 1 keeps repeated correlated views from saturating the distribution.
     Calibrated,
 }
 
@@ -77,7 +77,10 @@ pub enum SemanticStorage {
 pub struct FusionConfig {
     /// Update rule.
     pub rule: FusionRule,
-    /// α of [`FusionRule::Calibrated`], in (0, 1].
+    /// α of [`FusionRule::Calibrated`], in (0, 1]. Default 1 (floor only): on unseen synthetic rooms with
+    /// view-independent errors the plain product was already slightly under-confident (mean confidence 0.91 at
+    /// accuracy 0.94) and α = 0.5 made it more so (0.76) at equal accuracy; lower α only where a segmenter's
+    /// mistakes repeat across views.
     pub exponent: f32,
     /// Probability floor of [`FusionRule::Calibrated`], in [0, 1 / classes).
     pub floor: f32,
@@ -87,7 +90,7 @@ pub struct FusionConfig {
 
 impl Default for FusionConfig {
     fn default() -> Self {
-        FusionConfig { rule: FusionRule::Calibrated, exponent: 0.5, floor: 0.01, storage: SemanticStorage::Full }
+        FusionConfig { rule: FusionRule::Calibrated, exponent: 1.0, floor: 0.01, storage: SemanticStorage::Full }
     }
 }
 

@@ -67,15 +67,12 @@ pub fn write_points(path: &Path, points: &LabelledPoints) -> Result<()> {
 
 /// Writes the mesh as PLY, coloured by `colouring`.
 pub fn write_labelled_mesh(path: &Path, mesh: &Mesh, colouring: MeshColouring) -> Result<()> {
-    let colours = match colouring {
-        MeshColouring::Appearance => mesh.colours.clone(),
-        MeshColouring::Material => mesh.labels.iter().map(|&l| label_colour(l)).collect(),
-    };
-    let vertices = LabelledPoints {
-        positions: mesh.positions.clone(),
-        colours,
-        labels: mesh.labels.clone(),
-        confidences: mesh.confidences.clone(),
+    let vertices = match colouring {
+        MeshColouring::Appearance => mesh.vertices.clone(),
+        MeshColouring::Material => LabelledPoints {
+            colours: mesh.vertices.labels.iter().map(|&l| label_colour(l)).collect(),
+            ..mesh.vertices.clone()
+        },
     };
     write_mesh(path, &vertices, &mesh.triangles)
 }
@@ -87,7 +84,7 @@ pub fn material_areas(mesh: &Mesh) -> [f64; NUM_MATERIALS + 1] {
     for (t, tri) in mesh.triangles.iter().enumerate() {
         let third = mesh.triangle_area(t) / 3.0;
         for &v in tri {
-            areas[(mesh.labels[v as usize] as usize).min(NUM_MATERIALS)] += third;
+            areas[(mesh.vertices.labels[v as usize] as usize).min(NUM_MATERIALS)] += third;
         }
     }
     areas

@@ -8,6 +8,7 @@
 use std::sync::OnceLock;
 
 use matfusion_core::UNKNOWN_LABEL;
+use matfusion_io::ply::LabelledPoints;
 
 use crate::grid::{voxel_of, CoordMap, VoxelCoord, VoxelGrid, BLOCK_VOXELS};
 use crate::sampler::Sampler;
@@ -94,17 +95,12 @@ fn triangulate_case(case: usize) -> Vec<[usize; 3]> {
     triangles
 }
 
-/// A triangle mesh with per-vertex colour, label and confidence (world frame, metres).
+/// A triangle mesh whose vertices carry colour, label ([`UNKNOWN_LABEL`] where no distribution is near) and
+/// confidence (world frame, metres).
 #[derive(Debug, Clone, Default, PartialEq)]
 pub struct Mesh {
-    /// Vertex positions.
-    pub positions: Vec<[f32; 3]>,
-    /// Vertex colours.
-    pub colours: Vec<[u8; 3]>,
-    /// Vertex labels ([`UNKNOWN_LABEL`] where no distribution is near).
-    pub labels: Vec<u8>,
-    /// Probability of each vertex's label.
-    pub confidences: Vec<f32>,
+    /// The vertices.
+    pub vertices: LabelledPoints,
     /// Triangles as vertex indices, counter-clockwise seen from free space.
     pub triangles: Vec<[u32; 3]>,
 }
@@ -112,7 +108,8 @@ pub struct Mesh {
 impl Mesh {
     /// Area of triangle `t`, m².
     pub fn triangle_area(&self, t: usize) -> f64 {
-        let [a, b, c] = self.triangles[t].map(|i| nalgebra::Vector3::from(self.positions[i as usize]).cast::<f64>());
+        let [a, b, c] =
+            self.triangles[t].map(|i| nalgebra::Vector3::from(self.vertices.positions[i as usize]).cast::<f64>());
         0.5 * (b - a).cross(&(c - a)).norm()
     }
 
@@ -188,11 +185,9 @@ pub fn extract_mesh(grid: &VoxelGrid, voxel_size: f32) -> Mesh {
 /// Adds a vertex at grid position `g` (voxel-centre units) with the nearest colour and label.
 fn push_vertex(mesh: &mut Mesh, sampler: &Sampler, g: [f32; 3], voxel_size: f32) -> u32 {
     let (label, confidence) = sampler.label_near(g).unwrap_or((UNKNOWN_LABEL, 0.0));
-    mesh.positions.push(g.map(|c| (c + 0.5) * voxel_size));
-    mesh.colours.push(sampler.colour_near(g).unwrap_or([0; 3]));
-    mesh.labels.push(label);
-    mesh.confidences.push(confidence);
-    (mesh.positions.len() - 1) as u32
+    let colour = sampler.colour_near(g).unwrap_or([0; 3]);
+    mesh.vertices.push(g.map(|c| (c + 0.5) * voxel_size), colour, label, confidence);
+    (mesh.vertices.len() - 1) as u32
 }
 
 /// Flips the triangle when its normal opposes the cube's distance gradient.
@@ -201,7 +196,7 @@ fn orient(ids: &mut [u32; 3], mesh: &Mesh, values: &[f32; CORNERS]) {
         let bit = 1 << k;
         (0..CORNERS).filter(|c| c & bit != 0).map(|c| values[c] - values[c ^ bit]).sum::<f32>()
     });
-    let [a, b, c] = ids.map(|i| nalgebra::Vector3::from(mesh.positions[i as usize]));
+    let [a, b, c] = ids.map(|i| nalgebra::Vector3::from(mesh.vertices.positions[i as usize]));
     let normal = (b - a).cross(&(c - a));
     if normal.dot(&nalgebra::Vector3::from(gradient)) < 0.0 {
         ids.swap(1, 2);

@@ -296,7 +296,7 @@ mod tests {
     fn repeated_observations_converge_to_their_argmax() {
         for storage in [SemanticStorage::Full, SemanticStorage::Quantised] {
             let mut s = BlockSemantics::new(3, storage);
-            let c = contribution(&[0.5, 0.3, 0.2], &FusionConfig::default());
+            let c = contribution(&[0.5, 0.3, 0.2], &FusionConfig { exponent: 0.5, ..FusionConfig::default() });
             let mut last = 0.0;
             for _ in 0..40 {
                 s.apply(1, &c, 1.0);
@@ -325,12 +325,13 @@ mod tests {
     }
 
     #[test]
-    fn calibrated_is_less_confident_than_plain() {
+    fn tempering_is_less_confident_than_plain() {
+        let tempered = FusionConfig { exponent: 0.5, ..FusionConfig::default() };
         let mut plain_s = BlockSemantics::new(3, SemanticStorage::Full);
         let mut cal = BlockSemantics::new(3, SemanticStorage::Full);
         for _ in 0..5 {
             plain_s.apply(0, &contribution(&[0.6, 0.3, 0.1], &plain()), 1.0);
-            cal.apply(0, &contribution(&[0.6, 0.3, 0.1], &FusionConfig::default()), 1.0);
+            cal.apply(0, &contribution(&[0.6, 0.3, 0.1], &tempered), 1.0);
         }
         let (p, c) = (plain_s.best(0).unwrap().1, cal.best(0).unwrap().1);
         // Closed forms: plain 0.6⁵ / (0.6⁵ + 0.3⁵ + 0.1⁵); calibrated with α = 0.5 is the same with 2.5 powers.

@@ -1,5 +1,5 @@
 //! Material fusion on the synthetic world: fusing view-dependent segmenter errors over keyframes beats the
-//! single frames, the calibrated rule is as accurate as the plain product and less over-confident, quantised storage
+//! single frames, the calibrated rule is as accurate as the plain product and tempering lowers confidence, quantised storage
 //! costs little, the voxel CRF adds to it.
 
 use std::sync::Arc;
@@ -24,9 +24,10 @@ fn fusion_beats_single_frames_on_a_synthetic_office() {
         .iter()
         .map(|(i, f)| simulated_probabilities(&f.labels, NUM_MATERIALS, &segmenter, 100 + *i as u64).unwrap())
         .collect();
-    let run = |rule: FusionRule, storage: SemanticStorage, crf: bool| {
+    let run = |rule: FusionRule, exponent: f32, storage: SemanticStorage, crf: bool| {
         let mut map_config = MapConfig { voxel_size: 0.02, ..MapConfig::default() };
         map_config.fusion.rule = rule;
+        map_config.fusion.exponent = exponent;
         map_config.fusion.storage = storage;
         let mut map = SemanticMap::new(map_config, NUM_MATERIALS).unwrap();
         for ((i, frame), p) in keyframes.iter().zip(&predictions) {
@@ -56,10 +57,11 @@ fn fusion_beats_single_frames_on_a_synthetic_office() {
         }
         evaluation.scores()
     };
-    let calibrated = run(FusionRule::Calibrated, SemanticStorage::Full, false);
-    let plain = run(FusionRule::Plain, SemanticStorage::Full, false);
-    let quantised = run(FusionRule::Calibrated, SemanticStorage::Quantised, false);
-    let regularised = run(FusionRule::Calibrated, SemanticStorage::Full, true);
+    let calibrated = run(FusionRule::Calibrated, 1.0, SemanticStorage::Full, false);
+    let tempered = run(FusionRule::Calibrated, 0.5, SemanticStorage::Full, false);
+    let plain = run(FusionRule::Plain, 1.0, SemanticStorage::Full, false);
+    let quantised = run(FusionRule::Calibrated, 1.0, SemanticStorage::Quantised, false);
+    let regularised = run(FusionRule::Calibrated, 1.0, SemanticStorage::Full, true);
     let frame = calibrated.frame.unwrap();
     eprintln!("frame {frame:?}\ncalibrated {:?}\nplain {:?}\nquantised {:?}", calibrated.map, plain.map, quantised.map);
     eprintln!(
@@ -70,9 +72,11 @@ fn fusion_beats_single_frames_on_a_synthetic_office() {
     assert!(calibrated.map.pixel_accuracy > frame.pixel_accuracy + 0.1);
     assert!(calibrated.map.mean_iou >= plain.map.mean_iou - 0.01, "plain {:?}", plain.map);
     assert!((quantised.map.mean_iou - calibrated.map.mean_iou).abs() < 0.02, "quantised {:?}", quantised.map);
-    // The plain product is over-confident: its confidence exceeds its accuracy by more than the calibrated rule's.
-    let over = |s: &matfusion_map::MapScores| s.map_mean_confidence - s.map_labelled_accuracy;
-    assert!(over(&plain) > over(&calibrated), "plain {} calibrated {}", over(&plain), over(&calibrated));
+    // Confidence tracks accuracy within 0.15 for the default rule; tempering lowers it at the same accuracy.
+    let gap = |s: &matfusion_map::MapScores| s.map_mean_confidence - s.map_labelled_accuracy;
+    assert!(gap(&calibrated).abs() < 0.15, "confidence − accuracy {}", gap(&calibrated));
+    assert!(tempered.map_mean_confidence < calibrated.map_mean_confidence - 0.05);
+    assert!((tempered.map.mean_iou - calibrated.map.mean_iou).abs() < 0.02);
     assert!(regularised.map.mean_iou > calibrated.map.mean_iou, "map CRF {:?}", regularised.map);
     assert!(calibrated.completeness > 0.9 && calibrated.surface_error_median_m < 0.01);
 }

@@ -27,13 +27,13 @@ fn a_plane_is_reconstructed_within_half_a_voxel() {
         let map = map_of(&Scene::wall(1.5), voxel);
         let mesh = map.mesh();
         assert!(mesh.triangles.len() > 100, "{voxel}: {} triangles", mesh.triangles.len());
-        let worst = mesh.positions.iter().map(|p| (p[2] - 1.5).abs()).fold(0.0f32, f32::max);
+        let worst = mesh.vertices.positions.iter().map(|p| (p[2] - 1.5).abs()).fold(0.0f32, f32::max);
         assert!(worst < 0.5 * voxel, "voxel {voxel}: a mesh vertex is {worst} m off the plane");
         let points = surface_points(map.grid(), voxel, map.config().truncation());
         let worst = points.positions.iter().map(|p| (p[2] - 1.5).abs()).fold(0.0f32, f32::max);
         assert!(worst < 0.5 * voxel, "voxel {voxel}: a surface point is {worst} m off the plane");
         // Normals face the cameras (−z).
-        let [a, b, c] = mesh.triangles[0].map(|i| nalgebra::Vector3::from(mesh.positions[i as usize]));
+        let [a, b, c] = mesh.triangles[0].map(|i| nalgebra::Vector3::from(mesh.vertices.positions[i as usize]));
         assert!((b - a).cross(&(c - a)).z < 0.0);
     }
 }
@@ -90,7 +90,7 @@ fn re_integration_follows_a_pose_correction() {
     let mut direct = SemanticMap::new(MapConfig::default(), 23).unwrap();
     direct.integrate_keyframe(7, depth, colour, cam, truth, None).unwrap();
     let mesh = map.mesh();
-    assert!(mesh.positions.iter().all(|p| (p[2] - 1.5).abs() < 0.005));
+    assert!(mesh.vertices.positions.iter().all(|p| (p[2] - 1.5).abs() < 0.005));
     assert!((mesh.area() - direct.mesh().area()).abs() < 0.01 * direct.mesh().area());
     // A small correction below the thresholds leaves the keyframe alone.
     let nudged = looking_forward([0.0, 0.0, 0.002], 0.0, 0.0);
@@ -117,7 +117,7 @@ fn outputs_parse_with_an_independent_reader() {
     write_labelled_mesh(&dir.path().join("mesh.ply"), &mesh, MeshColouring::Material).unwrap();
     let points = surface_points(map.grid(), 0.01, map.config().truncation());
     matfusion_map::export::write_points(&dir.path().join("map.ply"), &points).unwrap();
-    for (name, expected) in [("mesh.ply", mesh.positions.len()), ("map.ply", points.len())] {
+    for (name, expected) in [("mesh.ply", mesh.vertices.positions.len()), ("map.ply", points.len())] {
         let mut file = std::fs::File::open(dir.path().join(name)).unwrap();
         let ply = Parser::<DefaultElement>::new().read_ply(&mut file).unwrap();
         let vertices = &ply.payload["vertex"];
