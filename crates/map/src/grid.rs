@@ -95,7 +95,12 @@ impl Hasher for CoordHasher {
         self.0
     }
     fn write(&mut self, bytes: &[u8]) {
-        for &b in bytes {
+        // Integer arrays hash as their raw bytes: take them four at a time.
+        let mut chunks = bytes.chunks_exact(4);
+        for c in &mut chunks {
+            self.write_u64(u32::from_le_bytes([c[0], c[1], c[2], c[3]]) as u64);
+        }
+        for &b in chunks.remainder() {
             self.write_u64(b as u64);
         }
     }
