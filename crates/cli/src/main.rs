@@ -26,6 +26,8 @@ enum Command {
     EvalSeg(commands::eval_seg::Args),
     /// RGB-D SLAM over a dataset folder: TUM trajectory out, ATE/RPE printed when the dataset has ground truth.
     Slam(commands::slam::Args),
+    /// Run the whole system on a dataset: SLAM, keyframe segmentation, semantic 3D map; all outputs in one folder.
+    Run(commands::run::Args),
     /// Build the semantic 3D map of a dataset from known poses (TSDF + per-voxel Bayesian material fusion).
     Map(commands::map::Args),
     /// Score a map against a labelled dataset: ray-cast labels vs single frames, surface error, completeness.
@@ -56,6 +58,7 @@ fn main() -> ExitCode {
         Command::Synth(args) => commands::synth::run(&args),
         Command::Crf(args) => commands::crf::run(&args),
         Command::Slam(args) => commands::slam::run(&args),
+        Command::Run(args) => commands::run::run(&args),
         Command::Map(args) => commands::map::run(&args),
         Command::EvalMap(args) => commands::eval_map::run(&args),
     };

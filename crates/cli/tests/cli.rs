@@ -35,7 +35,7 @@ fn assert_one_line_error(out: &Output, needle: &str) {
 
 #[test]
 fn every_command_has_help() {
-    for command in ["info", "eval-traj", "eval-seg", "slam", "synth", "crf", "map", "eval-map"] {
+    for command in ["info", "eval-traj", "eval-seg", "slam", "synth", "crf", "map", "eval-map", "run"] {
         let out = matfusion(&[command, "--help"]);
         assert!(out.status.success());
         assert!(String::from_utf8_lossy(&out.stdout).contains("Usage: matfusion"));
@@ -429,4 +429,51 @@ fn map_and_eval_map_on_a_synthetic_room() {
     assert!(!again.exists());
     std::fs::write(out.join("map.mfmap"), b"MFMAP\0v1 cut").unwrap();
     assert_one_line_error(&matfusion(&["eval-map", out_s, data_s]), "map.mfmap");
+}
+
+#[test]
+fn run_writes_every_output_and_stops_cleanly_on_sigint() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = dir.path().join("room");
+    let args = ["synth", "--seed", "8202", "--frames", "90", "--width", "320", "--height", "240"];
+    let result = matfusion(&[&args[..], &["--out", data.to_str().unwrap()]].concat());
+    assert!(result.status.success(), "{}", String::from_utf8_lossy(&result.stderr));
+    let data_s = data.to_str().unwrap();
+    let out = dir.path().join("run");
+    let run =
+        matfusion(&["run", data_s, "--out", out.to_str().unwrap(), "--segmenter", "simulated", "--max-frames", "45"]);
+    let stdout = String::from_utf8_lossy(&run.stdout);
+    assert!(run.status.success(), "{}", String::from_utf8_lossy(&run.stderr));
+    assert_eq!(value(&stdout, "frames"), "45");
+    assert_eq!(value(&stdout, "keyframes"), value(&stdout, "keyframes_labelled"));
+    assert!(value(&stdout, "ate_rmse_m").parse::<f64>().unwrap() < 0.03, "{stdout}");
+    assert_eq!(value(&stdout, "interrupted"), "false");
+    // The run folder is what eval-map reads.
+    let eval = matfusion(&["eval-map", out.to_str().unwrap(), data_s]);
+    let scores = String::from_utf8_lossy(&eval.stdout);
+    assert!(eval.status.success(), "{}", String::from_utf8_lossy(&eval.stderr));
+    // Two or three keyframes are too few for fusion to gain (that is measured in `crates/map/tests/fusion.rs`);
+    // here the labels must carry through the run: the map agrees with the ground truth where it has labels.
+    assert!(value(&scores, "map_labelled_accuracy").parse::<f64>().unwrap() > 0.6, "{scores}");
+    assert!(value(&scores, "completeness").parse::<f64>().unwrap() > 0.8, "{scores}");
+
+    // In real time the 90 frames take 3 s; SIGINT after 1.5 s stops reading and the outputs are still written.
+    let out = dir.path().join("interrupted");
+    let child = Command::new(env!("CARGO_BIN_EXE_matfusion"))
+        .args(["run", data_s, "--out", out.to_str().unwrap(), "--realtime"])
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    std::thread::sleep(std::time::Duration::from_millis(1500));
+    let killed = Command::new("kill").args(["-INT", &child.id().to_string()]).status().unwrap();
+    assert!(killed.success());
+    let output = child.wait_with_output().unwrap();
+    assert!(output.status.success(), "{}", String::from_utf8_lossy(&output.stderr));
+    let summary: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("summary.json")).unwrap()).unwrap();
+    assert_eq!(summary["interrupted"], true);
+    let tracked = summary["frames_tracked"].as_u64().unwrap();
+    assert!(tracked > 10 && tracked < 90, "{tracked}");
+    assert!(out.join("mesh.ply").is_file() && out.join("map.mfmap").is_file());
 }

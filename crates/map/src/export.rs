@@ -129,3 +129,68 @@ pub fn write_legend_png(path: &Path) -> Result<()> {
         image.write_to(w, image::ImageFormat::Png).map_err(std::io::Error::other)
     })
 }
+
+/// What [`write_map_folder`] wrote.
+#[derive(Debug, Clone, PartialEq)]
+pub struct MapFolderSummary {
+    /// Surface points in `map.ply`.
+    pub points: usize,
+    /// Triangles in the meshes.
+    pub triangles: usize,
+    /// Mesh area, m².
+    pub surface_area_m2: f64,
+    /// Area per material (index 23 = unknown), m².
+    pub material_areas_m2: [f64; NUM_MATERIALS + 1],
+}
+
+/// Writes a map's user outputs into `dir`: `map.mfmap`, `map.ply` (surface points), `mesh.ply` (appearance colours),
+/// `mesh_materials.ply` (material colours), `materials.csv`, `legend.png`.
+pub fn write_map_folder(dir: &Path, map: &crate::SemanticMap) -> Result<MapFolderSummary> {
+    let mesh = map.mesh();
+    let points = surface_points(map.grid(), map.config().voxel_size, map.config().truncation());
+    let areas = material_areas(&mesh);
+    crate::store::write_map(&dir.join("map.mfmap"), map)?;
+    write_points(&dir.join("map.ply"), &points)?;
+    write_labelled_mesh(&dir.join("mesh.ply"), &mesh, MeshColouring::Appearance)?;
+    write_labelled_mesh(&dir.join("mesh_materials.ply"), &mesh, MeshColouring::Material)?;
+    write_areas_csv(&dir.join("materials.csv"), &areas)?;
+    write_legend_png(&dir.join("legend.png"))?;
+    Ok(MapFolderSummary {
+        points: points.len(),
+        triangles: mesh.triangles.len(),
+        surface_area_m2: mesh.area(),
+        material_areas_m2: areas,
+    })
+}
+
+/// One keyframe as `keyframes.txt` lists it: frame index, timestamp and, when it was labelled, its single-frame
+/// prediction (argmax labels), which `eval-map` scores beside the map.
+#[derive(Debug, Clone)]
+pub struct KeyframeRecord {
+    /// Frame index in the dataset.
+    pub index: usize,
+    /// Timestamp, seconds.
+    pub timestamp: f64,
+    /// Predicted labels, when the keyframe was segmented.
+    pub prediction: Option<matfusion_core::Image<u8>>,
+}
+
+/// Writes `keyframes.txt` (`index timestamp file`, `-` for an unlabelled keyframe) and `predictions/NNNNNN.png`.
+pub fn write_keyframes(dir: &Path, keyframes: &[KeyframeRecord]) -> Result<()> {
+    let predictions = dir.join("predictions");
+    std::fs::create_dir_all(&predictions).map_err(|e| Error::io(&predictions, e))?;
+    let mut list =
+        String::from("# keyframe frame index, timestamp, predicted labels (u8 class, 255 = unknown; - = none)\n");
+    for k in keyframes {
+        let name = match &k.prediction {
+            Some(labels) => {
+                let name = format!("predictions/{:06}.png", k.index);
+                matfusion_io::labels::write_label_png(&dir.join(&name), labels)?;
+                name
+            }
+            None => "-".to_string(),
+        };
+        list.push_str(&format!("{} {:.6} {name}\n", k.index, k.timestamp));
+    }
+    matfusion_io::atomic::write_atomic(&dir.join("keyframes.txt"), |w| std::io::Write::write_all(w, list.as_bytes()))
+}

@@ -26,19 +26,25 @@ pub struct SemanticCloud {
 }
 
 impl SemanticCloud {
-    /// Back-projects every pixel of `probabilities` (sampled at the matching pixel of the full-size depth) of
-    /// `view` with depth within `min_depth..max_depth`.
-    pub fn from_view(view: &DepthView, probabilities: &ClassProbabilities, min_depth: f32, max_depth: f32) -> Self {
+    /// Back-projects depth pixels of `view` (within `min_depth..max_depth`) with the class probabilities of the
+    /// probability pixel covering each. Depth pixels are taken every `stride` pixels, chosen by the caller so that
+    /// neighbouring points stay within a voxel of each other: sampling only one point per probability pixel would
+    /// leave voxels without a distribution wherever a network's pixel is larger than a voxel (224² output on a
+    /// 640×480 frame covers 1.1 cm at 2 m).
+    pub fn from_view(
+        view: &DepthView,
+        probabilities: &ClassProbabilities,
+        min_depth: f32,
+        max_depth: f32,
+        stride: u32,
+    ) -> Self {
         let (w, h) = (view.camera.width, view.camera.height);
-        let (pw, ph) = (probabilities.width(), probabilities.height());
         let classes = probabilities.classes();
         let cam = view.camera;
+        let stride = stride.max(1) as usize;
         let mut cloud = SemanticCloud { classes, ..Default::default() };
-        for py in 0..ph {
-            for px in 0..pw {
-                // The full-resolution pixel at the centre of this probability pixel.
-                let x = ((((px as f64 + 0.5) * w as f64 / pw as f64) - 0.5).round() as u32).min(w - 1);
-                let y = ((((py as f64 + 0.5) * h as f64 / ph as f64) - 0.5).round() as u32).min(h - 1);
+        for y in (0..h).step_by(stride) {
+            for x in (0..w).step_by(stride) {
                 let d = view.depth.raw.data()[(y * w + x) as usize] as f32 / view.depth.scale;
                 if !(d > min_depth && d < max_depth) {
                     continue;
@@ -47,6 +53,7 @@ impl SemanticCloud {
                 cloud.points_camera.push([p.x as f32, p.y as f32, p.z as f32]);
                 let c = view.colour.pixel(x, y);
                 cloud.colours.push([c[0], c[1], c[2]]);
+                let (px, py) = probabilities.pixel_for(x, y, w, h);
                 cloud.probabilities.extend((0..classes).map(|c| probabilities.at(px, py, c)));
             }
         }

@@ -25,7 +25,8 @@ pub use config::{FusionConfig, FusionRule, MapConfig, ReintegrationConfig, Seman
 pub use crf3d::{regularise, MapCrfConfig};
 pub use evaluation::{MapEvaluation, MapScores, ScoredFrame};
 pub use export::{
-    material_areas, surface_points, write_areas_csv, write_labelled_mesh, write_legend_png, MeshColouring,
+    material_areas, surface_points, write_areas_csv, write_keyframes, write_labelled_mesh, write_legend_png,
+    write_map_folder, KeyframeRecord, MapFolderSummary, MeshColouring,
 };
 pub use fuse::{FusionStats, SemanticCloud};
 pub use integrate::{DepthView, IntegrationStats};

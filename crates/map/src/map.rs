@@ -132,8 +132,12 @@ impl SemanticMap {
         if self.keyframes.iter().any(|k| k.id == id) {
             return Err(Error::Invalid(format!("{what}: already in the map")));
         }
-        let cloud = probabilities
-            .map(|p| SemanticCloud::from_view(&keyframe.view(), p, self.config.min_depth, self.config.max_depth));
+        // Points at most a voxel apart at the far limit (see `SemanticCloud::from_view`).
+        let stride = ((self.config.voxel_size as f64 * camera.fx.min(camera.fy) / self.config.max_depth as f64).floor()
+            as u32)
+            .max(1);
+        let (min, max) = (self.config.min_depth, self.config.max_depth);
+        let cloud = probabilities.map(|p| SemanticCloud::from_view(&keyframe.view(), p, min, max, stride));
         let mut keyframe = keyframe;
         keyframe.cloud = cloud;
         let stats = self.apply_keyframe(&keyframe, 1.0)?;

@@ -26,7 +26,7 @@ pub struct Args {
     tolerance: f32,
 }
 
-/// One `index timestamp file` line of `keyframes.txt`.
+/// The labelled keyframes of `keyframes.txt` (`index timestamp file`; `-` marks an unlabelled one).
 fn read_keyframes(path: &std::path::Path) -> Result<Vec<(usize, PathBuf)>> {
     let text = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
     let mut out = Vec::new();
@@ -37,6 +37,7 @@ fn read_keyframes(path: &std::path::Path) -> Result<Vec<(usize, PathBuf)>> {
         let fields: Vec<&str> = line.split_whitespace().collect();
         let index = fields.first().and_then(|f| f.parse::<usize>().ok());
         match (index, fields.get(2), fields.len()) {
+            (Some(_), Some(&"-"), 3) => {}
             (Some(i), Some(file), 3) => out.push((i, path.with_file_name(file))),
             _ => return Err(Error::parse(path, n + 1, "expected `index timestamp file`").into()),
         }

@@ -2,7 +2,7 @@
 //! trajectory file), with material probabilities from the dataset's labels through the simulated segmenter
 //! until a trained network is used (`matfusion run`), and writes the map, its mesh and the material areas.
 
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 use std::sync::Arc;
 use std::time::Instant;
 
@@ -10,12 +10,9 @@ use anyhow::{Context, Result};
 use matfusion_core::frame::UndistortMap;
 use matfusion_core::{ClassProbabilities, StampedPose, Trajectory, NUM_MATERIALS};
 use matfusion_eval::simulated::{simulated_probabilities, SimulatedSegmenterConfig};
-use matfusion_io::labels::write_label_png;
 use matfusion_io::{open_dataset, read_tum_trajectory, write_tum_trajectory, DatasetConfig};
-use matfusion_map::export::write_points;
 use matfusion_map::{
-    material_areas, regularise, surface_points, write_areas_csv, write_labelled_mesh, write_legend_png, write_map,
-    DepthView, MapConfig, MapCrfConfig, MeshColouring, SemanticMap,
+    regularise, write_keyframes, write_map_folder, DepthView, KeyframeRecord, MapConfig, MapCrfConfig, SemanticMap,
 };
 use matfusion_synth::sequence::write_folder_atomically;
 
@@ -89,7 +86,7 @@ pub fn run(args: &Args) -> Result<()> {
     let undistort = (!camera.distortion.is_zero()).then(|| UndistortMap::new(&camera));
     let bar = progress_bar(frames, "mapping");
     let mut used_poses = Vec::new();
-    let mut keyframe_predictions = Vec::new();
+    let mut keyframes = Vec::new();
     let (mut without_pose, mut integrate_ms) = (0, Vec::new());
     for i in 0..frames {
         bar.inc(1);
@@ -115,9 +112,8 @@ pub fn run(args: &Args) -> Result<()> {
             };
             map.integrate_keyframe(i, depth, colour, frame.camera, pose, probabilities.as_ref())
                 .with_context(|| format!("frame {i}"))?;
-            if let Some(p) = probabilities {
-                keyframe_predictions.push((i, frame.timestamp, p.argmax().0));
-            }
+            let prediction = probabilities.map(|p| p.argmax().0);
+            keyframes.push(KeyframeRecord { index: i, timestamp: frame.timestamp, prediction });
         } else {
             let view = DepthView { depth: &depth, colour: &colour, camera: &frame.camera, world_from_camera: &pose };
             map.integrate_frame(&view, &format!("frame {i}"))?;
@@ -127,51 +123,29 @@ pub fn run(args: &Args) -> Result<()> {
     bar.finish_and_clear();
     anyhow::ensure!(!used_poses.is_empty(), "{}: no frame has a pose", args.dataset.display());
     let crf_voxels = if args.crf { Some(regularise(&mut map, &MapCrfConfig::default())?) } else { None };
-    let mesh = map.mesh();
-    let points = surface_points(map.grid(), config.voxel_size, config.truncation());
-    let areas = material_areas(&mesh);
-    write_folder_atomically(&args.out, |dir| {
-        write_map(&dir.join("map.mfmap"), &map)?;
-        write_points(&dir.join("map.ply"), &points)?;
-        write_labelled_mesh(&dir.join("mesh.ply"), &mesh, MeshColouring::Appearance)?;
-        write_labelled_mesh(&dir.join("mesh_materials.ply"), &mesh, MeshColouring::Material)?;
-        write_areas_csv(&dir.join("materials.csv"), &areas)?;
-        write_legend_png(&dir.join("legend.png"))?;
+    let written = write_folder_atomically(&args.out, |dir| {
+        let written = write_map_folder(dir, &map)?;
         write_tum_trajectory(&dir.join("trajectory.txt"), &used_poses)?;
-        write_predictions(dir, &keyframe_predictions)?;
+        write_keyframes(dir, &keyframes)?;
         let text = toml::to_string(&config).map_err(|e| matfusion_core::Error::Invalid(e.to_string()))?;
-        matfusion_io::atomic::write_atomic(&dir.join("config.toml"), |w| std::io::Write::write_all(w, text.as_bytes()))
+        matfusion_io::atomic::write_atomic(&dir.join("config.toml"), |w| {
+            std::io::Write::write_all(w, text.as_bytes())
+        })?;
+        Ok(written)
     })?;
     integrate_ms.sort_by(f64::total_cmp);
     println!("frames: {frames}");
     println!("frames_without_pose: {without_pose}");
     println!("keyframes: {}", map.keyframes().len());
-    println!("labelled_keyframes: {}", keyframe_predictions.len());
+    println!("labelled_keyframes: {}", keyframes.iter().filter(|k| k.prediction.is_some()).count());
     println!("blocks: {}", map.grid().len());
     println!("grid_mb: {:.1}", map.grid_bytes() as f64 / 1e6);
     println!("integrate_ms_median: {:.2}", integrate_ms[integrate_ms.len() / 2]);
-    println!("mesh_triangles: {}", mesh.triangles.len());
-    println!("surface_area_m2: {:.3}", mesh.area());
+    println!("mesh_triangles: {}", written.triangles);
+    println!("surface_area_m2: {:.3}", written.surface_area_m2);
     if let Some(n) = crf_voxels {
         println!("crf_voxels: {n}");
     }
     println!("out: {}", args.out.display());
     Ok(())
-}
-
-/// Keyframe predictions as label PNGs, listed in `keyframes.txt` (`index timestamp file`), for `eval-map`'s
-/// single-frame scores.
-fn write_predictions(
-    dir: &Path,
-    predictions: &[(usize, f64, matfusion_core::Image<u8>)],
-) -> matfusion_core::Result<()> {
-    std::fs::create_dir_all(dir.join("predictions"))
-        .map_err(|e| matfusion_core::Error::io(dir.join("predictions"), e))?;
-    let mut list = String::from("# keyframe index, timestamp, predicted labels (u8 class, 255 = unknown)\n");
-    for (i, t, labels) in predictions {
-        let name = format!("predictions/{i:06}.png");
-        write_label_png(&dir.join(&name), labels)?;
-        list.push_str(&format!("{i} {t:.6} {name}\n"));
-    }
-    matfusion_io::atomic::write_atomic(&dir.join("keyframes.txt"), |w| std::io::Write::write_all(w, list.as_bytes()))
 }

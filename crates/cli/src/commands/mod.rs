@@ -6,6 +6,7 @@ pub mod eval_seg;
 pub mod eval_traj;
 pub mod info;
 pub mod map;
+pub mod run;
 pub mod slam;
 pub mod synth;
 
@@ -15,8 +16,10 @@ use indicatif::{ProgressBar, ProgressStyle};
 pub fn progress_bar(total: usize, what: &str) -> ProgressBar {
     let bar = ProgressBar::new(total as u64);
     bar.set_style(
-        ProgressStyle::with_template(&format!("{{spinner}} {what} {{bar:40}} {{pos}}/{{len}} {{per_sec}} eta {{eta}}"))
-            .unwrap_or_else(|_| ProgressStyle::default_bar()),
+        ProgressStyle::with_template(&format!(
+            "{{spinner}} {what} {{bar:40}} {{pos}}/{{len}} {{per_sec}} eta {{eta}} {{msg}}"
+        ))
+        .unwrap_or_else(|_| ProgressStyle::default_bar()),
     );
     bar
 }

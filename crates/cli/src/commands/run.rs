@@ -1,0 +1,110 @@
+//! `matfusion run DATASET --out DIR`: the whole system — tracking, keyframe segmentation, semantic mapping — with
+//! every output in one folder.
+
+use std::path::PathBuf;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
+
+use anyhow::Result;
+use matfusion_io::{open_dataset, DatasetConfig};
+use matfusion_pipeline::{run as run_pipeline, write_run, PipelineConfig, Schedule, Segmenter, SimulatedSegmenter};
+use matfusion_synth::sequence::write_folder_atomically;
+
+use super::progress_bar;
+
+/// Where keyframe probabilities come from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum SegmenterChoice {
+    /// None: geometry and colour only.
+    None,
+    /// The simulated segmenter on the dataset's ground-truth labels (synthetic data; for measuring fusion).
+    Simulated,
+}
+
+/// Arguments of `run`.
+#[derive(clap::Args)]
+pub struct Args {
+    /// Dataset folder (TUM RGB-D or ICL-NUIM layout, or `matfusion synth` output).
+    dataset: PathBuf,
+    /// Output folder (must not exist or be empty).
+    #[arg(long)]
+    out: PathBuf,
+    /// Settings (TOML with optional `[queues]`, `[slam]`, `[map]` tables; see `PipelineConfig`).
+    #[arg(long)]
+    config: Option<PathBuf>,
+    /// Frames arrive at the recording's timestamps; frames the tracker cannot keep up with are dropped (counted).
+    #[arg(long)]
+    realtime: bool,
+    /// Keyframe segmenter (trained networks come with `--model` once they exist).
+    #[arg(long, value_enum, default_value_t = SegmenterChoice::None)]
+    segmenter: SegmenterChoice,
+    /// Use only the first N frames.
+    #[arg(long)]
+    max_frames: Option<usize>,
+}
+
+/// Runs the pipeline and writes its outputs; Ctrl-C stops reading and writes what was built so far.
+pub fn run(args: &Args) -> Result<()> {
+    let config = match &args.config {
+        Some(path) => PipelineConfig::from_toml_file(path)?,
+        None => PipelineConfig::default(),
+    };
+    config.validate()?;
+    let dataset = open_dataset(&args.dataset, &DatasetConfig::default())?;
+    let segmenter: Option<Box<dyn Segmenter>> = match args.segmenter {
+        SegmenterChoice::None => None,
+        SegmenterChoice::Simulated => {
+            anyhow::ensure!(
+                dataset.has_labels(),
+                "{}: --segmenter simulated needs label images",
+                args.dataset.display()
+            );
+            Some(Box::new(SimulatedSegmenter { seed: 7000, ..Default::default() }))
+        }
+    };
+    if args.out.exists() && std::fs::read_dir(&args.out)?.next().is_some() {
+        anyhow::bail!("{}: output folder exists and is not empty", args.out.display());
+    }
+    let stop = Arc::new(AtomicBool::new(false));
+    let handler_stop = stop.clone();
+    // A second Ctrl-C while the outputs are written kills the process as usual.
+    let _ = ctrlc::set_handler(move || {
+        if handler_stop.swap(true, Ordering::SeqCst) {
+            std::process::exit(130);
+        }
+    });
+    let frames = args.max_frames.map_or(dataset.len(), |n| n.min(dataset.len()));
+    let schedule = if args.realtime { Schedule::Realtime } else { Schedule::Offline };
+    let bar = progress_bar(frames, "running");
+    let result = run_pipeline(dataset.as_ref(), frames, &config, segmenter, schedule, &stop, |p| {
+        bar.set_position(p.frames as u64);
+        bar.set_message(format!("real-time factor {:.2}", p.realtime_factor));
+    })?;
+    bar.finish_and_clear();
+    let written = write_folder_atomically(&args.out, |dir| write_run(dir, &result, &config))?;
+    let s = &result.summary;
+    println!("frames: {}", s.frames);
+    println!("frames_tracked: {}", s.frames_tracked);
+    println!("keyframes: {}", s.keyframes);
+    println!("keyframes_labelled: {}", s.keyframes_labelled);
+    println!("dropped_frames: {}", s.dropped_frames);
+    println!("unreadable_frames: {}", s.unreadable_frames.len());
+    println!("lost_frames: {}", s.lost_frames);
+    println!("loop_closures: {}", s.loop_closures);
+    println!("reintegrated_keyframes: {}", s.reintegrated_keyframes);
+    println!("wall_s: {:.2}", s.wall_s);
+    println!("sequence_s: {:.2}", s.sequence_s);
+    println!("realtime_factor: {:.3}", s.realtime_factor);
+    println!("tracking_ms_median: {:.2}", s.stages.tracking_ms_median);
+    println!("segmentation_ms_mean: {:.2}", s.stages.segmentation_ms_mean);
+    println!("mapping_ms_mean: {:.2}", s.stages.mapping_ms_mean);
+    println!("peak_memory_mb: {:.0}", s.peak_memory_mb);
+    if let Some(ate) = s.ate_rmse_m {
+        println!("ate_rmse_m: {ate:.4}");
+    }
+    println!("mesh_triangles: {}", written.triangles);
+    println!("surface_area_m2: {:.3}", written.surface_area_m2);
+    println!("interrupted: {}", s.interrupted);
+    println!("out: {}", args.out.display());
+    Ok(())
+}

@@ -1,0 +1,58 @@
+//! The effective configuration of a run (written to `config.toml` in the output folder).
+
+use serde::{Deserialize, Serialize};
+
+use matfusion_core::{Error, Result};
+use matfusion_map::MapConfig;
+use matfusion_slam::SlamConfig;
+
+/// Queue lengths between the stages.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct QueueConfig {
+    /// Decoded frames waiting for the tracker. In real-time mode a frame that finds this queue full is dropped.
+    pub frames: usize,
+    /// Keyframes waiting for the segmenter. Never dropped: a full queue makes the tracker wait, and real-time mode
+    /// then drops incoming frames instead (counted), so every keyframe is labelled.
+    pub keyframes: usize,
+}
+
+impl Default for QueueConfig {
+    fn default() -> Self {
+        QueueConfig { frames: 4, keyframes: 16 }
+    }
+}
+
+/// Everything a run is configured by.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Default)]
+#[serde(default, deny_unknown_fields)]
+pub struct PipelineConfig {
+    /// Queues.
+    pub queues: QueueConfig,
+    /// Tracker.
+    pub slam: SlamConfig,
+    /// Map.
+    pub map: MapConfig,
+}
+
+impl PipelineConfig {
+    /// Checks every part.
+    pub fn validate(&self) -> Result<()> {
+        if self.queues.frames == 0 || self.queues.keyframes == 0 {
+            return Err(Error::Invalid("pipeline config: queue lengths must be at least 1".into()));
+        }
+        self.slam.validate().map_err(|e| Error::Invalid(format!("pipeline config: slam: {e}")))?;
+        self.map.validate()
+    }
+
+    /// Reads and validates a TOML file; errors name the file and line.
+    pub fn from_toml_file(path: &std::path::Path) -> Result<Self> {
+        let text = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
+        let config: PipelineConfig = toml::from_str(&text).map_err(|e| {
+            let line = e.span().map_or(0, |s| text[..s.start.min(text.len())].lines().count().max(1));
+            Error::parse(path, line, e.message().to_string())
+        })?;
+        config.validate().map_err(|e| Error::format(path, e.to_string()))?;
+        Ok(config)
+    }
+}

@@ -1,0 +1,409 @@
+//! The run loop: a reader thread, the tracker on the calling thread, a segmentation worker and a mapping worker,
+//! joined by bounded channels. Frames travel forward once; loop closures send corrected keyframe poses to the
+//! mapper, which re-integrates the keyframes that moved.
+
+use std::collections::HashMap;
+use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
+use std::sync::mpsc::{sync_channel, Receiver, SyncSender, TrySendError};
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use serde::Serialize;
+
+use matfusion_core::{ClassProbabilities, Error, Pose, Result, RgbdFrame, StampedPose, Trajectory, NUM_MATERIALS};
+use matfusion_eval::absolute_trajectory_error;
+use matfusion_io::Dataset;
+use matfusion_map::{KeyframeRecord, SemanticMap};
+use matfusion_slam::{Slam, SlamStats};
+
+use crate::config::PipelineConfig;
+use crate::segmenter::Segmenter;
+
+/// When frames are processed.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Schedule {
+    /// Every frame, as fast as possible.
+    Offline,
+    /// Frames arrive at the recording's timestamps; a frame that finds the tracker's queue full is dropped
+    /// (counted). Keyframes are never dropped.
+    Realtime,
+}
+
+/// Progress reported after each tracked frame.
+#[derive(Debug, Clone, Copy)]
+pub struct Progress {
+    /// Frames handled so far (tracked, lost, dropped or unreadable).
+    pub frames: usize,
+    /// Frames in the run.
+    pub total: usize,
+    /// Wall time so far over sequence time so far.
+    pub realtime_factor: f64,
+}
+
+/// Milliseconds per stage.
+#[derive(Debug, Clone, Default, PartialEq, Serialize)]
+pub struct StageTimes {
+    /// Reading and decoding a frame (mean).
+    pub read_ms_mean: f64,
+    /// Tracking a frame (median).
+    pub tracking_ms_median: f64,
+    /// Tracking a frame (mean).
+    pub tracking_ms_mean: f64,
+    /// Segmenting a keyframe (mean).
+    pub segmentation_ms_mean: f64,
+    /// Integrating and fusing a keyframe (mean).
+    pub mapping_ms_mean: f64,
+    /// Re-integrating keyframes after pose corrections (total).
+    pub reintegration_ms_total: f64,
+}
+
+/// What `summary.json` holds.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct RunSummary {
+    /// Frames in the run.
+    pub frames: usize,
+    /// Frames with a pose.
+    pub frames_tracked: usize,
+    /// Keyframes made by the tracker.
+    pub keyframes: usize,
+    /// Keyframes with material probabilities fused into the map.
+    pub keyframes_labelled: usize,
+    /// Frames dropped because the tracker was behind (real-time mode only).
+    pub dropped_frames: usize,
+    /// Frames that could not be read or used, with the reason.
+    pub unreadable_frames: Vec<(usize, String)>,
+    /// Keyframes whose segmentation failed, with the reason (they add geometry only).
+    pub segmentation_failures: Vec<(usize, String)>,
+    /// Frames the tracker lost.
+    pub lost_frames: usize,
+    /// Loop closures.
+    pub loop_closures: usize,
+    /// Keyframe re-integrations after pose corrections.
+    pub reintegrated_keyframes: usize,
+    /// Wall time, seconds.
+    pub wall_s: f64,
+    /// Time span of the processed frames in the recording, seconds.
+    pub sequence_s: f64,
+    /// `wall_s / sequence_s` (≤ 1: keeps up with the camera).
+    pub realtime_factor: f64,
+    /// Per-stage times.
+    pub stages: StageTimes,
+    /// Peak resident memory of the process, MB (Linux `VmHWM`; 0 where unknown).
+    pub peak_memory_mb: f64,
+    /// ATE RMSE against the dataset's ground truth, metres.
+    pub ate_rmse_m: Option<f64>,
+    /// The segmenter used.
+    pub segmenter: String,
+    /// Offline or real time.
+    pub schedule: Schedule,
+    /// Whether the run was stopped early (Ctrl-C); the outputs hold everything up to that point.
+    pub interrupted: bool,
+    /// The tracker's counters.
+    pub slam: SlamStats,
+}
+
+/// Everything a run produced.
+pub struct RunResult {
+    /// `(frame index, timestamp, world_from_camera)` of every tracked frame, after the final optimisation.
+    pub trajectory: Vec<(usize, f64, Pose)>,
+    /// The keyframes, with their single-frame predictions.
+    pub keyframes: Vec<KeyframeRecord>,
+    /// The map.
+    pub map: SemanticMap,
+    /// The figures.
+    pub summary: RunSummary,
+}
+
+/// A keyframe on its way to the segmenter and the mapper.
+struct KeyframeJob {
+    id: usize,
+    frame: Arc<RgbdFrame>,
+    world_from_camera: Pose,
+}
+
+enum MapperMessage {
+    Keyframe(KeyframeJob, Option<ClassProbabilities>),
+    /// Latest poses of all keyframes after an optimisation.
+    Corrections(Vec<(usize, Pose)>),
+}
+
+/// What the mapper hands back.
+struct MapperOutcome {
+    map: SemanticMap,
+    labelled: usize,
+    reintegrated: usize,
+    mapping_seconds: Vec<f64>,
+    reintegration_seconds: f64,
+}
+
+/// Runs the whole system over frames `0..frames` of `dataset`. `stop` ends reading early (the frames already read
+/// are finished and the map is complete up to them). Errors are for a broken setup only (bad configuration, a map
+/// that rejects a keyframe); unreadable frames and failed segmentations are counted and listed in the summary.
+pub fn run(
+    dataset: &dyn Dataset,
+    frames: usize,
+    config: &PipelineConfig,
+    segmenter: Option<Box<dyn Segmenter>>,
+    schedule: Schedule,
+    stop: &AtomicBool,
+    mut progress: impl FnMut(Progress),
+) -> Result<RunResult> {
+    config.validate()?;
+    let frames = frames.min(dataset.len());
+    if frames == 0 {
+        return Err(Error::Invalid(format!("{}: no frames", dataset.root().display())));
+    }
+    let slam_error = |e: matfusion_slam::SlamError| Error::Invalid(e.to_string());
+    let mut slam = Slam::new(config.slam.clone(), dataset.header().camera).map_err(slam_error)?;
+    let map = SemanticMap::new(config.map.clone(), NUM_MATERIALS)?;
+    let segmenter_name = segmenter.as_ref().map_or("none".to_string(), |s| s.name());
+    let t0 = dataset.timestamp(0);
+    let start = Instant::now();
+    let dropped = AtomicUsize::new(0);
+    let mut unreadable = Vec::new();
+    let mut tracking_seconds = Vec::new();
+    let mut read_seconds = Vec::new();
+    let mut keyframes: Vec<KeyframeRecord> = Vec::new();
+    let mut keyframe_slot: HashMap<usize, usize> = HashMap::new();
+    let mut handled = 0;
+    let mut last_timestamp = t0;
+
+    let (frame_tx, frame_rx) = sync_channel::<(usize, Result<RgbdFrame>, f64)>(config.queues.frames);
+    let (job_tx, job_rx) = sync_channel::<KeyframeJob>(config.queues.keyframes);
+    let (map_tx, map_rx) = sync_channel::<MapperMessage>(config.queues.keyframes);
+    let (prediction_tx, prediction_rx) = std::sync::mpsc::channel::<(usize, Option<Result<ClassProbabilities>>, f64)>();
+
+    let mapper_outcome = std::thread::scope(|scope| -> Result<MapperOutcome> {
+        let dropped = &dropped;
+        scope.spawn(move || read_frames(dataset, frames, schedule, t0, start, stop, frame_tx, dropped));
+        let segment_map_tx = map_tx.clone();
+        scope.spawn(move || segment_keyframes(segmenter, job_rx, segment_map_tx, prediction_tx));
+        let mapper = scope.spawn(move || map_keyframes(map, map_rx));
+
+        for (index, frame, read_s) in frame_rx {
+            // Dropped frames never reach this loop, so every index up to this one has been handled.
+            handled = index + 1;
+            read_seconds.push(read_s);
+            let frame = match frame {
+                Ok(frame) => frame,
+                Err(e) => {
+                    unreadable.push((index, e.to_string()));
+                    continue;
+                }
+            };
+            last_timestamp = frame.timestamp;
+            let timestamp = frame.timestamp;
+            let outcome = match slam.track(frame) {
+                Ok(outcome) => outcome,
+                Err(e) => {
+                    unreadable.push((index, e.to_string()));
+                    continue;
+                }
+            };
+            tracking_seconds.push(outcome.seconds);
+            if outcome.keyframe {
+                if let Some(kf) = slam.keyframes().last() {
+                    let job = KeyframeJob {
+                        id: kf.id,
+                        frame: kf.frame.clone(),
+                        world_from_camera: slam.keyframe_pose(kf.id),
+                    };
+                    keyframe_slot.insert(kf.id, keyframes.len());
+                    keyframes.push(KeyframeRecord { index, timestamp, prediction: None });
+                    // Blocking: keyframes are never dropped (real-time mode drops incoming frames instead).
+                    if job_tx.send(job).is_err() {
+                        break;
+                    }
+                }
+            }
+            if outcome.loop_closures > 0 && map_tx.send(MapperMessage::Corrections(all_poses(&slam))).is_err() {
+                break;
+            }
+            let sequence = (timestamp - t0).max(1e-3);
+            progress(Progress {
+                frames: handled,
+                total: frames,
+                realtime_factor: start.elapsed().as_secs_f64() / sequence,
+            });
+        }
+        drop(job_tx);
+        slam.finish().map_err(slam_error)?;
+        let _ = map_tx.send(MapperMessage::Corrections(all_poses(&slam)));
+        drop(map_tx);
+        mapper.join().map_err(|_| Error::Invalid("the mapping thread panicked".into()))?
+    })?;
+
+    // Single-frame predictions, for eval-map, matched to their keyframes.
+    let mut segmentation_seconds = Vec::new();
+    let mut segmentation_failures = Vec::new();
+    for (id, result, seconds) in prediction_rx {
+        let Some(&n) = keyframe_slot.get(&id) else { continue };
+        segmentation_seconds.push(seconds);
+        match result {
+            Some(Ok(p)) => keyframes[n].prediction = Some(p.argmax().0),
+            Some(Err(e)) => segmentation_failures.push((keyframes[n].index, e.to_string())),
+            None => {}
+        }
+    }
+    let trajectory = slam.trajectory();
+    let wall_s = start.elapsed().as_secs_f64();
+    let sequence_s = (last_timestamp - t0).max(1e-3);
+    let ate_rmse_m = dataset.ground_truth().and_then(|gt| {
+        let poses =
+            trajectory.iter().map(|&(_, timestamp, world_from_camera)| StampedPose { timestamp, world_from_camera });
+        absolute_trajectory_error(gt, &Trajectory::new(poses.collect()), 0.02, false).ok().map(|a| a.translation.rmse)
+    });
+    let stats = slam.stats().clone();
+    let summary = RunSummary {
+        frames,
+        frames_tracked: trajectory.len(),
+        keyframes: stats.keyframes,
+        keyframes_labelled: mapper_outcome.labelled,
+        dropped_frames: dropped.load(Ordering::Relaxed),
+        unreadable_frames: unreadable,
+        segmentation_failures,
+        lost_frames: stats.lost_frames,
+        loop_closures: stats.loop_closures,
+        reintegrated_keyframes: mapper_outcome.reintegrated,
+        wall_s,
+        sequence_s,
+        realtime_factor: wall_s / sequence_s,
+        stages: StageTimes {
+            read_ms_mean: mean_ms(&read_seconds),
+            tracking_ms_median: median_ms(&tracking_seconds),
+            tracking_ms_mean: mean_ms(&tracking_seconds),
+            segmentation_ms_mean: mean_ms(&segmentation_seconds),
+            mapping_ms_mean: mean_ms(&mapper_outcome.mapping_seconds),
+            reintegration_ms_total: mapper_outcome.reintegration_seconds * 1e3,
+        },
+        peak_memory_mb: peak_memory_mb(),
+        ate_rmse_m,
+        segmenter: segmenter_name,
+        schedule,
+        interrupted: stop.load(Ordering::Relaxed),
+        slam: stats,
+    };
+    Ok(RunResult { trajectory, keyframes, map: mapper_outcome.map, summary })
+}
+
+fn all_poses(slam: &Slam) -> Vec<(usize, Pose)> {
+    slam.keyframes().iter().map(|k| (k.id, slam.keyframe_pose(k.id))).collect()
+}
+
+/// The reader thread: decodes frames in order; in real time it waits for each frame's timestamp and drops a frame
+/// that finds the queue full.
+#[allow(clippy::too_many_arguments)]
+fn read_frames(
+    dataset: &dyn Dataset,
+    frames: usize,
+    schedule: Schedule,
+    t0: f64,
+    start: Instant,
+    stop: &AtomicBool,
+    frame_tx: SyncSender<(usize, Result<RgbdFrame>, f64)>,
+    dropped: &AtomicUsize,
+) {
+    for index in 0..frames {
+        if stop.load(Ordering::Relaxed) {
+            break;
+        }
+        if schedule == Schedule::Realtime {
+            let due = Duration::from_secs_f64((dataset.timestamp(index) - t0).max(0.0));
+            if let Some(wait) = due.checked_sub(start.elapsed()) {
+                std::thread::sleep(wait);
+            }
+        }
+        let read_start = Instant::now();
+        let frame = dataset.frame(index);
+        let item = (index, frame, read_start.elapsed().as_secs_f64());
+        match schedule {
+            Schedule::Offline => {
+                if frame_tx.send(item).is_err() {
+                    break;
+                }
+            }
+            Schedule::Realtime => match frame_tx.try_send(item) {
+                Ok(()) => {}
+                Err(TrySendError::Full(_)) => {
+                    dropped.fetch_add(1, Ordering::Relaxed);
+                }
+                Err(TrySendError::Disconnected(_)) => break,
+            },
+        }
+    }
+}
+
+/// The segmentation worker: probabilities for each keyframe, forwarded with it to the mapper.
+fn segment_keyframes(
+    mut segmenter: Option<Box<dyn Segmenter>>,
+    jobs: Receiver<KeyframeJob>,
+    map_tx: SyncSender<MapperMessage>,
+    predictions: std::sync::mpsc::Sender<(usize, Option<Result<ClassProbabilities>>, f64)>,
+) {
+    for job in jobs {
+        let start = Instant::now();
+        let result = segmenter.as_mut().map(|s| s.segment(&job.frame));
+        let seconds = start.elapsed().as_secs_f64();
+        let probabilities = result.as_ref().and_then(|r| r.as_ref().ok()).cloned();
+        let _ = predictions.send((job.id, result, seconds));
+        if map_tx.send(MapperMessage::Keyframe(job, probabilities)).is_err() {
+            break;
+        }
+    }
+}
+
+/// The mapping worker: integrates keyframes with their latest known poses and re-integrates moved ones.
+fn map_keyframes(mut map: SemanticMap, messages: Receiver<MapperMessage>) -> Result<MapperOutcome> {
+    let mut latest: HashMap<usize, Pose> = HashMap::new();
+    let (mut labelled, mut reintegrated, mut reintegration_seconds) = (0, 0, 0.0);
+    let mut mapping_seconds = Vec::new();
+    for message in messages {
+        match message {
+            MapperMessage::Keyframe(job, probabilities) => {
+                let start = Instant::now();
+                let pose = latest.get(&job.id).copied().unwrap_or(job.world_from_camera);
+                let frame = &job.frame;
+                map.integrate_keyframe(
+                    job.id,
+                    Arc::new(frame.depth.clone()),
+                    Arc::new(frame.colour.clone()),
+                    frame.camera,
+                    pose,
+                    probabilities.as_ref(),
+                )?;
+                labelled += probabilities.is_some() as usize;
+                mapping_seconds.push(start.elapsed().as_secs_f64());
+            }
+            MapperMessage::Corrections(poses) => {
+                let start = Instant::now();
+                latest.extend(poses);
+                reintegrated += map.update_poses(|id| latest.get(&id).copied())?.reintegrated;
+                reintegration_seconds += start.elapsed().as_secs_f64();
+            }
+        }
+    }
+    Ok(MapperOutcome { map, labelled, reintegrated, mapping_seconds, reintegration_seconds })
+}
+
+fn mean_ms(seconds: &[f64]) -> f64 {
+    seconds.iter().sum::<f64>() / seconds.len().max(1) as f64 * 1e3
+}
+
+fn median_ms(seconds: &[f64]) -> f64 {
+    let mut s = seconds.to_vec();
+    s.sort_by(f64::total_cmp);
+    s.get(s.len() / 2).copied().unwrap_or(0.0) * 1e3
+}
+
+/// Peak resident set size from `/proc/self/status` (Linux), MB.
+fn peak_memory_mb() -> f64 {
+    std::fs::read_to_string("/proc/self/status")
+        .ok()
+        .and_then(|s| {
+            s.lines()
+                .find_map(|l| l.strip_prefix("VmHWM:"))
+                .and_then(|v| v.trim().trim_end_matches("kB").trim().parse::<f64>().ok())
+        })
+        .map_or(0.0, |kb| kb / 1024.0)
+}

@@ -1,0 +1,101 @@
+//! The run loop end to end on a synthetic room: offline and real time, interruption, corrupt frames.
+
+use std::sync::atomic::{AtomicBool, Ordering};
+
+use matfusion_io::{open_dataset, DatasetConfig};
+use matfusion_pipeline::{run, write_run, PipelineConfig, Schedule, SimulatedSegmenter};
+use matfusion_synth::{write_tum_folder, Preset, Sequence, SynthConfig, TextureLibrary, TextureSearch};
+
+fn synthetic_folder(dir: &std::path::Path, frames: usize) -> std::path::PathBuf {
+    let library = TextureLibrary::load(&TextureSearch::default());
+    let config =
+        SynthConfig { preset: Preset::Office, seed: 8301, frames, width: 320, height: 240, ..Default::default() };
+    let sequence = Sequence::new(&config, &library).unwrap();
+    let out = dir.join("office");
+    write_tum_folder(&sequence, &out, |_| {}).unwrap();
+    out
+}
+
+fn config() -> PipelineConfig {
+    let mut config = PipelineConfig::default();
+    config.map.voxel_size = 0.02;
+    config
+}
+
+#[test]
+fn offline_and_realtime_runs_write_every_output() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = synthetic_folder(dir.path(), 60);
+    let dataset = open_dataset(&data, &DatasetConfig::default()).unwrap();
+    let stop = AtomicBool::new(false);
+    let segmenter = Box::new(SimulatedSegmenter::default());
+    let result = run(dataset.as_ref(), 60, &config(), Some(segmenter), Schedule::Offline, &stop, |_| {}).unwrap();
+    let s = &result.summary;
+    assert_eq!((s.frames, s.frames_tracked, s.dropped_frames), (60, 60, 0), "{s:?}");
+    assert!(s.keyframes >= 3 && s.keyframes_labelled == s.keyframes, "{s:?}");
+    assert!(s.ate_rmse_m.unwrap() < 0.02, "{s:?}");
+    assert!(!s.interrupted && s.unreadable_frames.is_empty());
+    assert_eq!(result.keyframes.iter().filter(|k| k.prediction.is_some()).count(), s.keyframes);
+    let out = dir.path().join("run");
+    std::fs::create_dir(&out).unwrap();
+    write_run(&out, &result, &config()).unwrap();
+    for file in [
+        "trajectory.txt",
+        "keyframes.txt",
+        "map.ply",
+        "mesh.ply",
+        "materials.csv",
+        "summary.json",
+        "config.toml",
+        "map.mfmap",
+    ] {
+        assert!(out.join(file).is_file(), "{file}");
+    }
+    let summary: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("summary.json")).unwrap()).unwrap();
+    assert_eq!(summary["frames"], 60);
+    assert!(summary["realtime_factor"].as_f64().unwrap() > 0.0);
+    assert!(summary["ate_rmse_m"].as_f64().unwrap() < 0.02);
+    // The written config reads back as the effective one.
+    assert_eq!(PipelineConfig::from_toml_file(&out.join("config.toml")).unwrap(), config());
+
+    // Real time: every frame is either tracked or counted as dropped, and every keyframe is labelled.
+    let segmenter = Box::new(SimulatedSegmenter::default());
+    let result = run(dataset.as_ref(), 60, &config(), Some(segmenter), Schedule::Realtime, &stop, |_| {}).unwrap();
+    let s = &result.summary;
+    assert_eq!(s.frames_tracked + s.dropped_frames + s.lost_frames + s.slam.skipped_frames, 60, "{s:?}");
+    assert_eq!(s.keyframes_labelled, s.keyframes);
+    // Real time cannot finish before the recording has played (2 s at 30 Hz, less one frame).
+    assert!(s.wall_s >= 59.0 / 30.0 - 0.05, "{}", s.wall_s);
+}
+
+#[test]
+fn interruption_and_corrupt_frames_leave_a_complete_map() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = synthetic_folder(dir.path(), 40);
+    // Frame 20's colour image is replaced by garbage.
+    let rgb = std::fs::read_to_string(data.join("rgb.txt")).unwrap();
+    let name =
+        rgb.lines().filter(|l| !l.starts_with('#')).nth(20).unwrap().split_whitespace().nth(1).unwrap().to_string();
+    std::fs::write(data.join(&name), b"not a png").unwrap();
+    let dataset = open_dataset(&data, &DatasetConfig::default()).unwrap();
+    let stop = AtomicBool::new(false);
+    let result = run(dataset.as_ref(), 40, &config(), None, Schedule::Offline, &stop, |_| {}).unwrap();
+    let s = &result.summary;
+    assert_eq!(s.unreadable_frames.len(), 1, "{s:?}");
+    assert_eq!(s.unreadable_frames[0].0, 20);
+    assert!(s.unreadable_frames[0].1.contains(&name), "{:?}", s.unreadable_frames);
+    assert_eq!(s.frames_tracked, 39);
+
+    // Stopping after 15 frames: the map holds what was read, the summary says so.
+    let result = run(dataset.as_ref(), 40, &config(), None, Schedule::Offline, &stop, |p| {
+        if p.frames >= 15 {
+            stop.store(true, Ordering::Relaxed);
+        }
+    })
+    .unwrap();
+    let s = &result.summary;
+    assert!(s.interrupted && s.frames_tracked < 40 && s.frames_tracked >= 15, "{s:?}");
+    assert!(!result.map.grid().is_empty());
+    assert!(result.map.mesh().triangles.len() > 100);
+}
