@@ -30,7 +30,7 @@ pub use export::{
 };
 pub use fuse::{FusionStats, SemanticCloud};
 pub use integrate::{DepthView, IntegrationStats};
-pub use map::{MapKeyframe, ReintegrationStats, SemanticMap};
+pub use map::{CompactProbabilities, MapKeyframe, ReintegrationStats, SemanticMap};
 pub use mesh::Mesh;
 pub use raycast::RaycastImages;
 pub use store::{read_map, write_map};

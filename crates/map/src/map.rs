@@ -13,7 +13,8 @@ use crate::integrate::{integrate, DepthView, IntegrationStats};
 use crate::mesh::{extract_mesh, Mesh};
 use crate::raycast::{raycast, RaycastImages};
 
-/// A keyframe as the map keeps it: its images, the pose it is integrated with, and its semantic point cloud.
+/// A keyframe as the map keeps it: its images, the pose it is integrated with, and its class probabilities, from
+/// which its semantic point cloud is rebuilt whenever it is (re-)integrated.
 #[derive(Debug, Clone)]
 pub struct MapKeyframe {
     /// Caller's identifier (the tracker's keyframe id).
@@ -26,8 +27,10 @@ pub struct MapKeyframe {
     pub camera: PinholeCamera,
     /// The pose the keyframe is integrated with now.
     pub world_from_camera: Pose,
-    /// Its semantic point cloud (camera frame), when it was labelled.
-    pub cloud: Option<SemanticCloud>,
+    /// Its class probabilities in 16-bit fixed point, when it was labelled. Kept instead of the point cloud (23 f32
+    /// per point: 28 MB per 640×480 keyframe); the cloud is rebuilt from these same values for integration and
+    /// removal, so removal stays exact.
+    pub probabilities: Option<CompactProbabilities>,
 }
 
 impl MapKeyframe {
@@ -122,7 +125,8 @@ impl SemanticMap {
         probabilities: Option<&ClassProbabilities>,
     ) -> Result<(IntegrationStats, FusionStats)> {
         let what = format!("keyframe {id}");
-        let keyframe = MapKeyframe { id, depth, colour, camera, world_from_camera, cloud: None };
+        let compact = probabilities.map(CompactProbabilities::new);
+        let keyframe = MapKeyframe { id, depth, colour, camera, world_from_camera, probabilities: compact };
         keyframe.view().validate(&what)?;
         if let Some(p) = probabilities {
             if p.classes() != self.classes {
@@ -132,14 +136,6 @@ impl SemanticMap {
         if self.keyframes.iter().any(|k| k.id == id) {
             return Err(Error::Invalid(format!("{what}: already in the map")));
         }
-        // Points at most a voxel apart at the far limit (see `SemanticCloud::from_view`).
-        let stride = ((self.config.voxel_size as f64 * camera.fx.min(camera.fy) / self.config.max_depth as f64).floor()
-            as u32)
-            .max(1);
-        let (min, max) = (self.config.min_depth, self.config.max_depth);
-        let cloud = probabilities.map(|p| SemanticCloud::from_view(&keyframe.view(), p, min, max, stride));
-        let mut keyframe = keyframe;
-        keyframe.cloud = cloud;
         let stats = self.apply_keyframe(&keyframe, 1.0)?;
         self.keyframes.push(keyframe);
         self.frames_integrated += 1;
@@ -214,9 +210,38 @@ fn apply_keyframe(
 ) -> Result<(IntegrationStats, FusionStats)> {
     let view = keyframe.view();
     let geometry = integrate(grid, config, &view, sign);
-    let fusion = match &keyframe.cloud {
-        Some(cloud) => fuse(grid, &config.fusion, config.voxel_size, cloud, &view, sign)?,
+    let fusion = match &keyframe.probabilities {
+        Some(compact) => {
+            // Points at most a voxel apart at the far limit (see `SemanticCloud::from_view`).
+            let f = keyframe.camera.fx.min(keyframe.camera.fy);
+            let stride = ((config.voxel_size as f64 * f / config.max_depth as f64).floor() as u32).max(1);
+            let cloud = SemanticCloud::from_view(&view, &compact.expand()?, config.min_depth, config.max_depth, stride);
+            fuse(grid, &config.fusion, config.voxel_size, &cloud, &view, sign)?
+        }
         None => FusionStats::default(),
     };
     Ok((geometry, fusion))
+}
+
+/// Class probabilities in 16-bit fixed point (resolution 1/65535).
+#[derive(Debug, Clone, PartialEq)]
+pub struct CompactProbabilities {
+    width: u32,
+    height: u32,
+    classes: usize,
+    data: Vec<u16>,
+}
+
+impl CompactProbabilities {
+    /// Quantises `p`.
+    pub fn new(p: &ClassProbabilities) -> Self {
+        let data = p.data().iter().map(|&v| (v * 65535.0).round() as u16).collect();
+        CompactProbabilities { width: p.width(), height: p.height(), classes: p.classes(), data }
+    }
+
+    /// The probabilities back as f32 (the same values every time).
+    pub fn expand(&self) -> Result<ClassProbabilities> {
+        let data = self.data.iter().map(|&q| q as f32 / 65535.0).collect();
+        ClassProbabilities::new(self.width, self.height, self.classes, data)
+    }
 }
