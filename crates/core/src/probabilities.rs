@@ -102,20 +102,16 @@ impl ClassProbabilities {
     /// The most probable class per pixel and its probability.
     pub fn argmax(&self) -> (Image<u8>, Image<f32>) {
         let n = self.width as usize * self.height as usize;
-        let mut labels = Vec::with_capacity(n);
-        let mut confidence = Vec::with_capacity(n);
+        let mut labels = Image::filled(self.width, self.height, 1, 0u8);
+        let mut confidence = Image::filled(self.width, self.height, 1, 0.0f32);
         for i in 0..n {
             let (best, p) = (0..self.classes)
                 .map(|c| (c, self.data[c * n + i]))
                 .fold((0, f32::NEG_INFINITY), |a, b| if b.1 > a.1 { b } else { a });
-            labels.push(best.min(254) as u8);
-            confidence.push(p);
+            labels.data_mut()[i] = best.min(254) as u8;
+            confidence.data_mut()[i] = p;
         }
-        // Invariant: both vectors have width × height elements with one channel.
-        (
-            Image::from_vec(self.width, self.height, 1, labels).expect("sizes match"),
-            Image::from_vec(self.width, self.height, 1, confidence).expect("sizes match"),
-        )
+        (labels, confidence)
     }
 }
 

@@ -16,16 +16,7 @@ use matfusion_map::{
 };
 use matfusion_synth::sequence::write_folder_atomically;
 
-use super::progress_bar;
-
-/// Where material probabilities come from.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
-pub enum Semantics {
-    /// Geometry and colour only.
-    None,
-    /// The simulated segmenter on the dataset's ground-truth labels (view-dependent errors).
-    Simulated,
-}
+use super::{progress_bar, LabelSource};
 
 /// Arguments of `map`.
 #[derive(clap::Args)]
@@ -48,8 +39,8 @@ pub struct Args {
     #[arg(long, default_value_t = 5)]
     keyframe_every: usize,
     /// Material probabilities.
-    #[arg(long, value_enum, default_value_t = Semantics::None)]
-    semantics: Semantics,
+    #[arg(long, value_enum, default_value_t = LabelSource::None)]
+    semantics: LabelSource,
     /// Regularise the fused labels with the voxel dense CRF before writing.
     #[arg(long)]
     crf: bool,
@@ -76,7 +67,7 @@ pub fn run(args: &Args) -> Result<()> {
             format!("{}: no ground truth; give the poses with --trajectory", args.dataset.display())
         })?,
     };
-    if args.semantics == Semantics::Simulated && !dataset.has_labels() {
+    if args.semantics == LabelSource::Simulated && !dataset.has_labels() {
         anyhow::bail!("{}: --semantics simulated needs a dataset with label images", args.dataset.display());
     }
     let frames = args.max_frames.map_or(dataset.len(), |n| n.min(dataset.len()));
@@ -105,7 +96,7 @@ pub fn run(args: &Args) -> Result<()> {
         let start = Instant::now();
         if i % args.keyframe_every == 0 {
             let probabilities: Option<ClassProbabilities> = match (args.semantics, &frame.labels) {
-                (Semantics::Simulated, Some(labels)) => {
+                (LabelSource::Simulated, Some(labels)) => {
                     Some(simulated_probabilities(labels, NUM_MATERIALS, &segmenter, 7000 + i as u64)?)
                 }
                 _ => None,

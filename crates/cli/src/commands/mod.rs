@@ -23,3 +23,12 @@ pub fn progress_bar(total: usize, what: &str) -> ProgressBar {
     );
     bar
 }
+
+/// Where keyframe class probabilities come from (trained networks join with `--model` once they exist).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum LabelSource {
+    /// None: geometry and colour only.
+    None,
+    /// The simulated segmenter on the dataset's ground-truth labels (view-dependent errors; synthetic data).
+    Simulated,
+}

@@ -10,16 +10,7 @@ use matfusion_io::{open_dataset, DatasetConfig};
 use matfusion_pipeline::{run as run_pipeline, write_run, PipelineConfig, Schedule, Segmenter, SimulatedSegmenter};
 use matfusion_synth::sequence::write_folder_atomically;
 
-use super::progress_bar;
-
-/// Where keyframe probabilities come from.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
-pub enum SegmenterChoice {
-    /// None: geometry and colour only.
-    None,
-    /// The simulated segmenter on the dataset's ground-truth labels (synthetic data; for measuring fusion).
-    Simulated,
-}
+use super::{progress_bar, LabelSource};
 
 /// Arguments of `run`.
 #[derive(clap::Args)]
@@ -36,8 +27,8 @@ pub struct Args {
     #[arg(long)]
     realtime: bool,
     /// Keyframe segmenter (trained networks come with `--model` once they exist).
-    #[arg(long, value_enum, default_value_t = SegmenterChoice::None)]
-    segmenter: SegmenterChoice,
+    #[arg(long, value_enum, default_value_t = LabelSource::None)]
+    segmenter: LabelSource,
     /// Use only the first N frames.
     #[arg(long)]
     max_frames: Option<usize>,
@@ -52,8 +43,8 @@ pub fn run(args: &Args) -> Result<()> {
     config.validate()?;
     let dataset = open_dataset(&args.dataset, &DatasetConfig::default())?;
     let segmenter: Option<Box<dyn Segmenter>> = match args.segmenter {
-        SegmenterChoice::None => None,
-        SegmenterChoice::Simulated => {
+        LabelSource::None => None,
+        LabelSource::Simulated => {
             anyhow::ensure!(
                 dataset.has_labels(),
                 "{}: --segmenter simulated needs label images",
