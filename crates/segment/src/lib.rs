@@ -1,13 +1,16 @@
-//! Material segmentation for matfusion on burn 0.22: the CRF-RNN layer (mean-field CRF inference as network
-//! layers, trained end to end) over the permutohedral lattice of `matfusion-crf`. The FCN networks, weight import
-//! and training come with their issue.
+//! Material segmentation for matfusion on burn 0.22: FCN-32s/16s/8s on VGG-16 and a light FCN on
+//! EfficientNet-Lite0 ([`nets`]), the CRF-RNN layer (mean-field CRF inference as network layers, trained end to
+//! end) over the permutohedral lattice of `matfusion-crf`, weight import ([`import`]).
 #![deny(missing_docs)]
 
 pub mod crf_rnn;
 pub mod crf_rnn_host;
+pub mod import;
+pub mod nets;
 
 pub use crf_rnn::{crf_rnn, CrfRnn, CrfRnnBackend};
 pub use crf_rnn_host::CrfRnnConfig;
+pub use nets::{Architecture, InputNormalisation, Network};
 
 /// Errors of the segmentation crate.
 #[derive(Debug, thiserror::Error)]
@@ -18,4 +21,10 @@ pub enum SegmentError {
     /// The dense CRF refused its input.
     #[error(transparent)]
     Crf(#[from] matfusion_crf::CrfError),
+    /// A weight file that does not fit the network.
+    #[error("{0}")]
+    Weights(String),
+    /// A checkpoint that could not be parsed.
+    #[error(transparent)]
+    Checkpoint(#[from] import::torch_legacy::CheckpointError),
 }
