@@ -18,6 +18,8 @@ struct Cli {
 
 #[derive(Subcommand)]
 enum Command {
+    /// The built-in default: render a synthetic office, run the whole system with the shipped model, print scores.
+    Demo(commands::demo::Args),
     /// Describe an RGB-D dataset folder (TUM or ICL-NUIM layout): frames, intrinsics, depth validity, ground truth.
     Info(commands::info::Args),
     /// Trajectory error of an estimate against ground truth (both TUM format): ATE RMSE and RPE, as evo computes them.
@@ -34,6 +36,12 @@ enum Command {
     EvalMap(commands::eval_map::Args),
     /// Dense-CRF mean-field inference on one image (pydensecrf conventions: unary (L, H, W) = −log p, labels (H, W)).
     Crf(commands::crf::Args),
+    /// Material segmentation of colour images: label PNG, colour overlay (and probabilities) per image.
+    Segment(commands::segment::SegmentArgs),
+    /// Material of each image's centre (MINC-2500 patch protocol): `path: class probability`.
+    Classify(commands::segment::ClassifyArgs),
+    /// Train a material segmentation model (FCN stages, then CRF-RNN end to end) with checkpoints and resume.
+    Train(commands::train::Args),
     /// Render a synthetic indoor sequence (TUM folder with material labels), or MINC-style training patches.
     Synth(commands::synth::Args),
 }
@@ -52,9 +60,13 @@ fn main() -> ExitCode {
         }
     };
     let result = match cli.command {
+        Command::Demo(args) => commands::demo::run(&args),
         Command::Info(args) => commands::info::run(&args),
         Command::EvalTraj(args) => commands::eval_traj::run(&args),
         Command::EvalSeg(args) => commands::eval_seg::run(&args),
+        Command::Segment(args) => commands::segment::segment(&args),
+        Command::Classify(args) => commands::segment::classify(&args),
+        Command::Train(args) => commands::train::run(&args),
         Command::Synth(args) => commands::synth::run(&args),
         Command::Crf(args) => commands::crf::run(&args),
         Command::Slam(args) => commands::slam::run(&args),

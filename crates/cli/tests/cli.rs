@@ -35,7 +35,21 @@ fn assert_one_line_error(out: &Output, needle: &str) {
 
 #[test]
 fn every_command_has_help() {
-    for command in ["info", "eval-traj", "eval-seg", "slam", "synth", "crf", "map", "eval-map", "run"] {
+    for command in [
+        "info",
+        "eval-traj",
+        "eval-seg",
+        "slam",
+        "synth",
+        "crf",
+        "map",
+        "eval-map",
+        "run",
+        "demo",
+        "segment",
+        "classify",
+        "train",
+    ] {
         let out = matfusion(&[command, "--help"]);
         assert!(out.status.success());
         assert!(String::from_utf8_lossy(&out.stdout).contains("Usage: matfusion"));
@@ -448,6 +462,7 @@ fn run_writes_every_output_and_stops_cleanly_on_sigint() {
     assert_eq!(value(&stdout, "keyframes"), value(&stdout, "keyframes_labelled"));
     assert!(value(&stdout, "ate_rmse_m").parse::<f64>().unwrap() < 0.03, "{stdout}");
     assert_eq!(value(&stdout, "interrupted"), "false");
+    check_report(&out.join("report.html"), true);
     // The run folder is what eval-map reads.
     let eval = matfusion(&["eval-map", out.to_str().unwrap(), data_s]);
     let scores = String::from_utf8_lossy(&eval.stdout);
@@ -476,4 +491,76 @@ fn run_writes_every_output_and_stops_cleanly_on_sigint() {
     let tracked = summary["frames_tracked"].as_u64().unwrap();
     assert!(tracked > 10 && tracked < 90, "{tracked}");
     assert!(out.join("mesh.ply").is_file() && out.join("map.mfmap").is_file());
+}
+
+#[test]
+fn segment_and_classify_with_the_built_in_model() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = dir.path().join("room");
+    let args = ["synth", "--seed", "8203", "--frames", "1", "--width", "160", "--height", "120"];
+    let result = matfusion(&[&args[..], &["--out", data.to_str().unwrap()]].concat());
+    assert!(result.status.success(), "{}", String::from_utf8_lossy(&result.stderr));
+    let rgb_dir = data.join("rgb");
+    let image = std::fs::read_dir(&rgb_dir).unwrap().next().unwrap().unwrap().path();
+    let image_s = image.to_str().unwrap();
+    let out = dir.path().join("seg");
+    let run = matfusion(&["segment", image_s, "--out", out.to_str().unwrap(), "--probs", "--crf-iters", "0"]);
+    assert!(run.status.success(), "{}", String::from_utf8_lossy(&run.stderr));
+    let stem = image.file_stem().unwrap().to_str().unwrap();
+    let labels = matfusion_io::labels::read_label_png(&out.join(format!("{stem}.png"))).unwrap();
+    assert_eq!((labels.width(), labels.height()), (160, 120));
+    assert!(labels.data().iter().all(|&l| (l as usize) < 23));
+    assert!(out.join(format!("{stem}.overlay.png")).is_file());
+    let probs = matfusion_io::npy::read_npy(&out.join(format!("{stem}.probs.npy"))).unwrap();
+    assert_eq!(probs.shape, vec![120, 160, 23]);
+    let sums: Vec<f32> = probs.to_f32().chunks(23).map(|p| p.iter().sum()).collect();
+    assert!(sums.iter().all(|s| (s - 1.0).abs() < 1e-3));
+
+    let classify = matfusion(&["classify", image_s, "--size", "224"]);
+    let stdout = String::from_utf8_lossy(&classify.stdout);
+    assert!(classify.status.success(), "{}", String::from_utf8_lossy(&classify.stderr));
+    let line = stdout.lines().next().unwrap();
+    let rest = line.strip_prefix(&format!("{image_s}: ")).unwrap();
+    let (name, p) = rest.split_once(' ').unwrap();
+    assert!(matfusion_core::Material::from_name(name).is_some(), "{line}");
+    assert!((0.0..=1.0).contains(&p.parse::<f32>().unwrap()), "{line}");
+
+    assert_one_line_error(&matfusion(&["classify", "/no/such.png"]), "/no/such.png");
+    assert_one_line_error(&matfusion(&["classify", image_s, "--model", "/no/model.safetensors"]), "/no/model.toml");
+    assert_one_line_error(&matfusion(&["classify", image_s, "--size", "123"]), "--size 123");
+}
+
+/// `report.html` is self-contained (no URL of any kind outside inline data) and, when Chromium is installed (CI
+/// installs Debian's `chromium`), renders headless without console messages, with the trajectory plot drawn: the
+/// screenshot holds the estimate's stroke colour.
+fn check_report(path: &Path, with_labels: bool) {
+    let html = std::fs::read_to_string(path).unwrap();
+    for needle in ["http:", "https:", "src=\"//", "href=", "<script", "url("] {
+        assert!(!html.contains(needle), "report.html contains {needle}");
+    }
+    assert!(html.contains("<polyline"), "no trajectory plot");
+    assert_eq!(html.contains("Confusion matrix"), with_labels);
+    let chromium = ["/usr/bin/chromium", "/usr/bin/chromium-browser"].into_iter().find(|p| Path::new(p).exists());
+    let Some(chromium) = chromium else {
+        assert!(std::env::var("CI").as_deref() != Ok("true"), "CI: chromium is not installed");
+        eprintln!("skipped the browser check: no chromium");
+        return;
+    };
+    let dir = tempfile::tempdir().unwrap();
+    let shot = dir.path().join("report.png");
+    let out = Command::new(chromium)
+        .args(["--headless", "--no-sandbox", "--disable-gpu", "--enable-logging=stderr", "--v=0", "--hide-scrollbars"])
+        .arg(format!("--user-data-dir={}", dir.path().join("profile").display()))
+        .arg("--window-size=1200,900")
+        .arg(format!("--screenshot={}", shot.display()))
+        .arg(format!("file://{}", path.display()))
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "chromium failed: {stderr}");
+    let console: Vec<&str> = stderr.lines().filter(|l| l.contains("CONSOLE")).collect();
+    assert!(console.is_empty(), "console messages: {console:?}");
+    let image = image::open(&shot).unwrap().to_rgb8();
+    let red = image.pixels().filter(|p| p.0 == [0xd6, 0x27, 0x28]).count();
+    assert!(red > 100, "trajectory stroke not visible in the screenshot ({red} pixels)");
 }

@@ -7,10 +7,12 @@
 
 pub mod config;
 pub mod output;
+pub mod report;
 pub mod run;
 pub mod segmenter;
 
 pub use config::{PipelineConfig, QueueConfig};
 pub use output::write_run;
+pub use report::write_run_report;
 pub use run::{run, Progress, RunResult, RunSummary, Schedule, StageTimes};
-pub use segmenter::{Segmenter, SimulatedSegmenter};
+pub use segmenter::{NetworkSegmenter, Segmenter, SimulatedSegmenter};

@@ -39,3 +39,39 @@ impl Segmenter for SimulatedSegmenter {
         )
     }
 }
+
+/// A trained network (`matfusion-segment`) on each keyframe's colour image.
+pub struct NetworkSegmenter {
+    model: matfusion_segment::SegmentationModel,
+    device: burn::tensor::Device,
+    /// Network input size (width, height); `None` = the model's.
+    pub input_size: Option<[u32; 2]>,
+    /// CRF-RNN iterations; `None` = the model's.
+    pub crf_iterations: Option<usize>,
+}
+
+impl NetworkSegmenter {
+    /// Loads `default` or a `.safetensors` model; its classes must be the 23 materials in matfusion's order.
+    pub fn load(spec: &str) -> Result<Self> {
+        let device = burn::tensor::Device::flex();
+        let model = matfusion_segment::SegmentationModel::load(spec, &device)
+            .map_err(|e| Error::Invalid(format!("model {spec}: {e}")))?;
+        if !model.has_material_classes() {
+            return Err(Error::Invalid(format!("model {spec}: its classes are not the 23 MINC materials")));
+        }
+        Ok(NetworkSegmenter { model, device, input_size: None, crf_iterations: None })
+    }
+}
+
+impl Segmenter for NetworkSegmenter {
+    fn name(&self) -> String {
+        let crf = self.crf_iterations.or(self.model.card.crf.as_ref().map(|c| c.iterations)).unwrap_or(0);
+        format!("{} network, CRF-RNN T={crf}", self.model.card.architecture.name())
+    }
+
+    fn segment(&mut self, frame: &RgbdFrame) -> Result<ClassProbabilities> {
+        self.model
+            .predict(&frame.colour, self.input_size, self.crf_iterations, &self.device)
+            .map_err(|e| Error::Invalid(format!("frame {}: segmentation failed: {e}", frame.index)))
+    }
+}

@@ -5,11 +5,15 @@
 
 pub mod crf_rnn;
 pub mod crf_rnn_host;
+pub mod data;
 pub mod import;
+pub mod model;
 pub mod nets;
+pub mod train;
 
 pub use crf_rnn::{crf_rnn, CrfRnn, CrfRnnBackend};
 pub use crf_rnn_host::CrfRnnConfig;
+pub use model::{ModelCard, SegmentationModel, SegmentationNet};
 pub use nets::{Architecture, InputNormalisation, Network};
 
 /// Errors of the segmentation crate.
@@ -24,6 +28,9 @@ pub enum SegmentError {
     /// A weight file that does not fit the network.
     #[error("{0}")]
     Weights(String),
+    /// Training or validation data that cannot be used.
+    #[error("{0}")]
+    Data(String),
     /// A checkpoint that could not be parsed.
     #[error(transparent)]
     Checkpoint(#[from] import::torch_legacy::CheckpointError),

@@ -18,12 +18,12 @@ use super::progress_bar;
 #[derive(clap::Args)]
 pub struct Args {
     /// Folder written by `matfusion map` or `matfusion run` (map.mfmap, trajectory.txt, keyframes.txt).
-    map_dir: PathBuf,
+    pub(crate) map_dir: PathBuf,
     /// The dataset the map was built from, with label images.
-    dataset: PathBuf,
+    pub(crate) dataset: PathBuf,
     /// A pixel counts as complete when the map's depth is within this of the truth, metres.
     #[arg(long, default_value_t = 0.05)]
-    tolerance: f32,
+    pub(crate) tolerance: f32,
 }
 
 /// The labelled keyframes of `keyframes.txt` (`index timestamp file`; `-` marks an unlabelled one).

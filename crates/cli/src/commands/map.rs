@@ -16,6 +16,9 @@ use matfusion_map::{
 };
 use matfusion_synth::sequence::write_folder_atomically;
 
+use matfusion_pipeline::Segmenter;
+
+use super::segment::ModelArgs;
 use super::{progress_bar, LabelSource};
 
 /// Arguments of `map`.
@@ -41,6 +44,9 @@ pub struct Args {
     /// Material probabilities.
     #[arg(long, value_enum, default_value_t = LabelSource::None)]
     semantics: LabelSource,
+    /// The network (with `--semantics network`).
+    #[command(flatten)]
+    model: ModelArgs,
     /// Regularise the fused labels with the voxel dense CRF before writing.
     #[arg(long)]
     crf: bool,
@@ -73,6 +79,10 @@ pub fn run(args: &Args) -> Result<()> {
     let frames = args.max_frames.map_or(dataset.len(), |n| n.min(dataset.len()));
     let mut map = SemanticMap::new(config.clone(), NUM_MATERIALS)?;
     let segmenter = SimulatedSegmenterConfig::default();
+    let mut network = match args.semantics {
+        LabelSource::Network => Some(args.model.segmenter()?),
+        _ => None,
+    };
     let camera = dataset.header().camera;
     let undistort = (!camera.distortion.is_zero()).then(|| UndistortMap::new(&camera));
     let bar = progress_bar(frames, "mapping");
@@ -99,6 +109,10 @@ pub fn run(args: &Args) -> Result<()> {
                 (LabelSource::Simulated, Some(labels)) => {
                     Some(simulated_probabilities(labels, NUM_MATERIALS, &segmenter, 7000 + i as u64)?)
                 }
+                (LabelSource::Network, _) => match network.as_mut() {
+                    Some(net) => Some(net.segment(&frame)?),
+                    None => None,
+                },
                 _ => None,
             };
             map.integrate_keyframe(i, depth, colour, frame.camera, pose, probabilities.as_ref())

@@ -1,14 +1,17 @@
 //! One module per subcommand; each parses its arguments, calls the libraries and prints `key: value` lines.
 
 pub mod crf;
+pub mod demo;
 pub mod eval_map;
 pub mod eval_seg;
 pub mod eval_traj;
 pub mod info;
 pub mod map;
 pub mod run;
+pub mod segment;
 pub mod slam;
 pub mod synth;
+pub mod train;
 
 use indicatif::{ProgressBar, ProgressStyle};
 
@@ -24,11 +27,13 @@ pub fn progress_bar(total: usize, what: &str) -> ProgressBar {
     bar
 }
 
-/// Where keyframe class probabilities come from (trained networks join with `--model` once they exist).
+/// Where keyframe class probabilities come from.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
 pub enum LabelSource {
     /// None: geometry and colour only.
     None,
     /// The simulated segmenter on the dataset's ground-truth labels (view-dependent errors; synthetic data).
     Simulated,
+    /// A trained network (`--model`, default: the built-in model).
+    Network,
 }

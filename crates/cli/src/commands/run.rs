@@ -7,31 +7,37 @@ use std::sync::Arc;
 
 use anyhow::Result;
 use matfusion_io::{open_dataset, DatasetConfig};
-use matfusion_pipeline::{run as run_pipeline, write_run, PipelineConfig, Schedule, Segmenter, SimulatedSegmenter};
+use matfusion_pipeline::{
+    run as run_pipeline, write_run, write_run_report, PipelineConfig, Schedule, Segmenter, SimulatedSegmenter,
+};
 use matfusion_synth::sequence::write_folder_atomically;
 
+use super::segment::ModelArgs;
 use super::{progress_bar, LabelSource};
 
 /// Arguments of `run`.
 #[derive(clap::Args)]
 pub struct Args {
     /// Dataset folder (TUM RGB-D or ICL-NUIM layout, or `matfusion synth` output).
-    dataset: PathBuf,
+    pub(crate) dataset: PathBuf,
     /// Output folder (must not exist or be empty).
     #[arg(long)]
-    out: PathBuf,
+    pub(crate) out: PathBuf,
     /// Settings (TOML with optional `[queues]`, `[slam]`, `[map]` tables; see `PipelineConfig`).
     #[arg(long)]
-    config: Option<PathBuf>,
+    pub(crate) config: Option<PathBuf>,
     /// Frames arrive at the recording's timestamps; frames the tracker cannot keep up with are dropped (counted).
     #[arg(long)]
-    realtime: bool,
-    /// Keyframe segmenter (trained networks come with `--model` once they exist).
-    #[arg(long, value_enum, default_value_t = LabelSource::None)]
-    segmenter: LabelSource,
+    pub(crate) realtime: bool,
+    /// Keyframe segmenter: a trained network (see `--model`), the simulated one (synthetic data), or none.
+    #[arg(long, value_enum, default_value_t = LabelSource::Network)]
+    pub(crate) segmenter: LabelSource,
+    /// The network (with `--segmenter network`).
+    #[command(flatten)]
+    pub(crate) model: ModelArgs,
     /// Use only the first N frames.
     #[arg(long)]
-    max_frames: Option<usize>,
+    pub(crate) max_frames: Option<usize>,
 }
 
 /// Runs the pipeline and writes its outputs; Ctrl-C stops reading and writes what was built so far.
@@ -52,6 +58,7 @@ pub fn run(args: &Args) -> Result<()> {
             );
             Some(Box::new(SimulatedSegmenter { seed: 7000, ..Default::default() }))
         }
+        LabelSource::Network => Some(Box::new(args.model.segmenter()?)),
     };
     if args.out.exists() && std::fs::read_dir(&args.out)?.next().is_some() {
         anyhow::bail!("{}: output folder exists and is not empty", args.out.display());
@@ -72,7 +79,11 @@ pub fn run(args: &Args) -> Result<()> {
         bar.set_message(format!("real-time factor {:.2}", p.realtime_factor));
     })?;
     bar.finish_and_clear();
-    let written = write_folder_atomically(&args.out, |dir| write_run(dir, &result, &config))?;
+    let written = write_folder_atomically(&args.out, |dir| {
+        let written = write_run(dir, &result, &config)?;
+        write_run_report(&dir.join("report.html"), &result, written.material_areas_m2, dataset.as_ref())?;
+        Ok(written)
+    })?;
     let s = &result.summary;
     println!("frames: {}", s.frames);
     println!("frames_tracked: {}", s.frames_tracked);
@@ -96,6 +107,7 @@ pub fn run(args: &Args) -> Result<()> {
     println!("mesh_triangles: {}", written.triangles);
     println!("surface_area_m2: {:.3}", written.surface_area_m2);
     println!("interrupted: {}", s.interrupted);
+    println!("report: {}", args.out.join("report.html").display());
     println!("out: {}", args.out.display());
     Ok(())
 }

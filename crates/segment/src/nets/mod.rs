@@ -174,6 +174,28 @@ impl Network {
         }
     }
 
+    /// The network with its head at skip `level` (FCN's "net surgery" between the training stages 32s → 16s → 8s):
+    /// what the previous head learned is kept (class scores, the first 2× upsampling), new skips start at zero and
+    /// the new final upsampling at bilinear. Only the reference VGG FCNs change; the others are returned as they are.
+    pub fn with_level(self, level: SkipLevel, device: &Device) -> Self {
+        match self {
+            Network::Vgg(mut net) if net.head.geometry == Geometry::Reference && net.head.level != level => {
+                let classes = net.head.score_fr.weight.dims()[0];
+                let mut head = FcnHead::new([256, 512, 4096], classes, level, Geometry::Reference, device);
+                head.score_fr = net.head.score_fr;
+                if let (Some(old), Some(_)) = (net.head.score_pool4, &head.score_pool4) {
+                    head.score_pool4 = Some(old);
+                }
+                if let (Some(old), Some(_)) = (net.head.upscore2, &head.upscore2) {
+                    head.upscore2 = Some(old);
+                }
+                net.head = head;
+                Network::Vgg(net)
+            }
+            other => other,
+        }
+    }
+
     /// The FCN head (to read its skip level and geometry).
     pub fn head(&self) -> &FcnHead {
         match self {

@@ -1,0 +1,64 @@
+//! `matfusion demo`: the built-in default. Renders a synthetic office sequence (fixed seed, one the shipped model
+//! never saw), runs the whole system on it with the shipped model, and scores the map against the scene's ground
+//! truth. Needs no downloads and no data files (textures from Debian packages are used when installed).
+
+use std::path::PathBuf;
+
+use anyhow::{bail, Result};
+use matfusion_synth::{write_tum_folder, Preset, Sequence, SynthConfig, TextureLibrary, TextureSearch};
+
+use super::segment::ModelArgs;
+use super::{eval_map, progress_bar, run, LabelSource};
+
+/// The demo scene's seed (not among the shipped model's training or validation seeds).
+const DEMO_SEED: u64 = 8800;
+
+/// Arguments of `demo`.
+#[derive(clap::Args)]
+pub struct Args {
+    /// Output folder (must not exist or be empty); default: a new folder in the system's temporary directory.
+    #[arg(long)]
+    out: Option<PathBuf>,
+    /// Frames of the sequence (30 Hz).
+    #[arg(long, default_value_t = 300)]
+    frames: usize,
+    /// The segmentation network.
+    #[command(flatten)]
+    model: ModelArgs,
+}
+
+/// Runs `demo`.
+pub fn run(args: &Args) -> Result<()> {
+    let out =
+        args.out.clone().unwrap_or_else(|| std::env::temp_dir().join(format!("matfusion-demo-{}", std::process::id())));
+    if out.exists() && std::fs::read_dir(&out)?.next().is_some() {
+        bail!("{}: output folder exists and is not empty", out.display());
+    }
+    std::fs::create_dir_all(&out)?;
+    let dataset = out.join("dataset");
+    let library = TextureLibrary::load(&TextureSearch::default());
+    let config = SynthConfig { preset: Preset::Office, seed: DEMO_SEED, frames: args.frames, ..SynthConfig::default() };
+    let sequence = Sequence::new(&config, &library)?;
+    let bar = progress_bar(args.frames, "rendering");
+    write_tum_folder(&sequence, &dataset, |_| bar.inc(1))?;
+    bar.finish_and_clear();
+    // Synthetic frames at 640×480 overlap less densely than real ones (few depth edges); this keyframe threshold
+    // is the one measured to keep keyframes sparse there (see README).
+    let pipeline_config = out.join("pipeline.toml");
+    std::fs::write(&pipeline_config, "[slam.keyframes]\nmin_overlap = 0.3\n")?;
+    let run_dir = out.join("run");
+    println!("# matfusion run on a synthetic office (seed {DEMO_SEED}, {} frames)", args.frames);
+    run::run(&run::Args {
+        dataset: dataset.clone(),
+        out: run_dir.clone(),
+        config: Some(pipeline_config),
+        realtime: false,
+        segmenter: LabelSource::Network,
+        model: args.model.clone(),
+        max_frames: None,
+    })?;
+    println!("# scores against the scene's ground truth");
+    eval_map::run(&eval_map::Args { map_dir: run_dir.clone(), dataset, tolerance: 0.05 })?;
+    println!("outputs: {}", run_dir.display());
+    Ok(())
+}

@@ -1,0 +1,144 @@
+//! `matfusion segment IMAGE… --out DIR` (label PNG, colour overlay, optional probabilities per image) and
+//! `matfusion classify IMAGE…` (MINC-2500 protocol: the material of the patch centre).
+
+use std::path::{Path, PathBuf};
+
+use anyhow::{bail, Context, Result};
+use burn::tensor::Device;
+use matfusion_core::{ClassProbabilities, Material};
+use matfusion_io::npy::{write_npy, NpyArray, NpyData};
+use matfusion_pipeline::NetworkSegmenter;
+use matfusion_segment::SegmentationModel;
+
+/// Model options shared by `segment`, `classify`, `run`, `map` and `demo`.
+#[derive(clap::Args, Clone)]
+pub struct ModelArgs {
+    /// `default` (the model built into matfusion) or a `.safetensors` file with its `.toml` card beside it.
+    #[arg(long, default_value = "default")]
+    pub(crate) model: String,
+    /// CRF-RNN mean-field iterations (0 = the network alone); default: the model's own.
+    #[arg(long)]
+    pub(crate) crf_iters: Option<usize>,
+    /// Network input size: 224 (224×224), 320 (320×240) or 500 (500×500); default: the model's.
+    #[arg(long)]
+    pub(crate) size: Option<u32>,
+}
+
+impl ModelArgs {
+    /// The input size asked for.
+    pub(crate) fn input_size(&self) -> Result<Option<[u32; 2]>> {
+        Ok(match self.size {
+            None => None,
+            Some(224) => Some([224, 224]),
+            Some(320) => Some([320, 240]),
+            Some(500) => Some([500, 500]),
+            Some(other) => bail!("--size {other}: expected 224, 320 or 500"),
+        })
+    }
+
+    fn load(&self) -> Result<(SegmentationModel, Option<[u32; 2]>)> {
+        let size = self.input_size()?;
+        Ok((SegmentationModel::load(&self.model, &Device::flex())?, size))
+    }
+
+    /// The keyframe segmenter of `run`, `map` and `demo`.
+    pub(crate) fn segmenter(&self) -> Result<NetworkSegmenter> {
+        let mut segmenter = NetworkSegmenter::load(&self.model)?;
+        segmenter.input_size = self.input_size()?;
+        segmenter.crf_iterations = self.crf_iters;
+        Ok(segmenter)
+    }
+
+    fn predict(&self, model: &SegmentationModel, size: Option<[u32; 2]>, path: &Path) -> Result<ClassProbabilities> {
+        let rgb = matfusion_io::images::read_colour(path)?;
+        model.predict(&rgb, size, self.crf_iters, &Device::flex()).with_context(|| format!("{}", path.display()))
+    }
+}
+
+/// Arguments of `segment`.
+#[derive(clap::Args)]
+pub struct SegmentArgs {
+    /// Colour images (PNG or JPEG).
+    #[arg(required = true)]
+    images: Vec<PathBuf>,
+    /// Output folder: `x.png` labels (material index, 255 none), `x.overlay.png`, and `x.probs.npy` with --probs.
+    #[arg(long)]
+    out: PathBuf,
+    /// Also write the class probabilities (H, W, L) as float32 `.npy`.
+    #[arg(long)]
+    probs: bool,
+    #[command(flatten)]
+    model: ModelArgs,
+}
+
+/// Runs `segment`.
+pub fn segment(args: &SegmentArgs) -> Result<()> {
+    let (model, size) = args.model.load()?;
+    std::fs::create_dir_all(&args.out).with_context(|| format!("{}", args.out.display()))?;
+    for path in &args.images {
+        let probs = args.model.predict(&model, size, path)?;
+        let (labels, confidence) = probs.argmax();
+        let stem = path.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_else(|| "image".into());
+        let rgb = matfusion_io::images::read_colour(path)?;
+        matfusion_io::labels::write_label_png(&args.out.join(format!("{stem}.png")), &labels)?;
+        let overlay = matfusion_synth::sequence::label_overlay(&rgb, &labels, 0.55);
+        matfusion_io::images::write_png_u8(&args.out.join(format!("{stem}.overlay.png")), &overlay)?;
+        if args.probs {
+            let (w, h, l) = (probs.width() as usize, probs.height() as usize, probs.classes());
+            let data = (0..w * h)
+                .flat_map(|i| (0..l).map(move |c| (i, c)))
+                .map(|(i, c)| probs.at((i % w) as u32, (i / w) as u32, c))
+                .collect();
+            write_npy(
+                &args.out.join(format!("{stem}.probs.npy")),
+                &NpyArray { shape: vec![h, w, l], data: NpyData::F32(data) },
+            )?;
+        }
+        let mean_conf = confidence.data().iter().sum::<f32>() / confidence.data().len().max(1) as f32;
+        println!(
+            "{}: {} mean_confidence {mean_conf:.3}",
+            path.display(),
+            args.out.join(format!("{stem}.png")).display()
+        );
+    }
+    Ok(())
+}
+
+/// Arguments of `classify`.
+#[derive(clap::Args)]
+pub struct ClassifyArgs {
+    /// Colour images (e.g. MINC-2500 patches).
+    #[arg(required = true)]
+    images: Vec<PathBuf>,
+    #[command(flatten)]
+    model: ModelArgs,
+}
+
+/// Runs `classify`: argmax of the mean probability over the central quarter (half width × half height).
+pub fn classify(args: &ClassifyArgs) -> Result<()> {
+    let (model, size) = args.model.load()?;
+    for path in &args.images {
+        let probs = args.model.predict(&model, size, path)?;
+        let (class, p) = central_class(&probs);
+        let name = Material::from_label(class as u8).map_or(format!("class{class}"), |m| m.minc_name().to_string());
+        println!("{}: {name} {p:.4}", path.display());
+    }
+    Ok(())
+}
+
+/// The class with the largest mean probability over the central quarter of the image, and that mean.
+pub fn central_class(probs: &ClassProbabilities) -> (usize, f32) {
+    let (w, h) = (probs.width() as usize, probs.height() as usize);
+    let (x0, x1, y0, y1) = (w / 4, (3 * w).div_ceil(4).max(w / 4 + 1), h / 4, (3 * h).div_ceil(4).max(h / 4 + 1));
+    let mut sums = vec![0.0f64; probs.classes()];
+    for y in y0..y1.min(h) {
+        for x in x0..x1.min(w) {
+            for (c, s) in sums.iter_mut().enumerate() {
+                *s += probs.at(x as u32, y as u32, c) as f64;
+            }
+        }
+    }
+    let count = ((y1.min(h) - y0) * (x1.min(w) - x0)).max(1) as f64;
+    let (best, sum) = sums.iter().enumerate().fold((0, f64::MIN), |b, (c, &s)| if s > b.1 { (c, s) } else { b });
+    (best, (sum / count) as f32)
+}

@@ -1,0 +1,130 @@
+//! Inference time of every network at 224², 320×240 and 500² on this CPU, with and without the CRF-RNN layer
+//! (T = 5), side by side with ONNX Runtime on the same FCN-8s graph (`../shared/bench/ort_fcn_bench.py`, random
+//! weights, run in the same process tree right after ours); and the shipped default model's scores on synthetic
+//! frames it never saw (FCN alone, CRF-RNN 5 and 10 iterations).
+//!
+//! Run: `cargo bench -p matfusion-segment --bench networks` (prints `key: value` lines). Environment:
+//! `NET_BENCH=speed,accuracy` (parts), `NET_BENCH_NETS=lite,fcn8s-slim,fcn8s,…`, `NET_BENCH_REPEATS` (3),
+//! `ORT_PYTHON` (a Python with onnx + onnxruntime; `$BENCH_VENV/venv/bin/python` by default; `none` skips it).
+
+use std::path::PathBuf;
+use std::process::Command;
+use std::time::Instant;
+
+use burn::tensor::{Device, Distribution, Tensor};
+use matfusion_segment::data::{render_synthetic, SyntheticData};
+use matfusion_segment::train::evaluate;
+use matfusion_segment::{Architecture, CrfRnn, CrfRnnConfig, Network, SegmentationModel};
+use matfusion_synth::{TextureLibrary, TextureSearch};
+
+fn median(mut v: Vec<f64>) -> f64 {
+    v.sort_by(f64::total_cmp);
+    v[v.len() / 2]
+}
+
+fn env_list(name: &str, default: &str) -> Vec<String> {
+    std::env::var(name).unwrap_or_else(|_| default.into()).split(',').map(|s| s.trim().to_string()).collect()
+}
+
+fn ort_python() -> Option<PathBuf> {
+    match std::env::var("ORT_PYTHON") {
+        Ok(p) if p == "none" => None,
+        Ok(p) => Some(PathBuf::from(p)),
+        Err(_) => {
+            let venv = std::env::var_os("BENCH_VENV")
+                .map(PathBuf::from)
+                .or_else(|| std::env::var_os("HOME").map(|h| PathBuf::from(h).join(".cache/matfusion-bench")))?;
+            Some(venv.join("venv/bin/python")).filter(|p| p.exists())
+        }
+    }
+}
+
+/// ONNX Runtime ms per forward pass of the reference FCN-8s at `h`×`w` (2 threads).
+fn ort_ms(python: &PathBuf, h: usize, w: usize, repeats: usize) -> Option<f64> {
+    let script = concat!(env!("CARGO_MANIFEST_DIR"), "/../../../shared/bench/ort_fcn_bench.py");
+    let out = Command::new(python)
+        .args([script, "--net", "fcn8s", "--classes", "23", "--threads", "2"])
+        .args(["--repeats", &repeats.to_string(), "--size", &h.to_string(), &w.to_string()])
+        .output()
+        .ok()?;
+    let key = format!("ms_median_{h}x{w}:");
+    let text = String::from_utf8_lossy(&out.stdout);
+    text.lines().find_map(|l| l.strip_prefix(&key)).and_then(|v| v.trim().parse().ok())
+}
+
+fn speed() {
+    let device = Device::flex();
+    let repeats: usize = std::env::var("NET_BENCH_REPEATS").ok().and_then(|v| v.parse().ok()).unwrap_or(3);
+    let ort = ort_python();
+    println!("threads: {}", rayon::current_num_threads());
+    for name in env_list("NET_BENCH_NETS", "lite,fcn8s-slim,fcn32s,fcn8s") {
+        let Some(architecture) = Architecture::from_name(&name) else {
+            println!("unknown network {name}");
+            continue;
+        };
+        let net = Network::new(architecture, 23, &device);
+        let crf = CrfRnn::new(23, CrfRnnConfig::default(), &device);
+        for (h, w) in [(224usize, 224usize), (240, 320), (500, 500)] {
+            let input = Tensor::<4>::random([1, 3, h, w], Distribution::Uniform(-1.0, 1.0), &device);
+            let image = Tensor::<4>::random([1, 3, h, w], Distribution::Uniform(0.0, 255.0), &device);
+            let _ = net.forward(input.clone()).into_data(); // warm-up
+            let (mut plain, mut with_crf) = (Vec::new(), Vec::new());
+            for _ in 0..repeats {
+                let start = Instant::now();
+                let logits = net.forward(input.clone());
+                // Reading the data back forces the computation to finish before the clock stops.
+                drop(logits.clone().into_data());
+                plain.push(start.elapsed().as_secs_f64() * 1e3);
+                drop(crf.forward(logits, image.clone()).expect("shapes fit").into_data());
+                with_crf.push(start.elapsed().as_secs_f64() * 1e3);
+            }
+            let key = format!("{}_{}x{}", architecture.name(), w, h);
+            println!("{key}_ms: {:.1}", median(plain));
+            println!("{key}_crf5_ms: {:.1}", median(with_crf));
+            if architecture == Architecture::Fcn8s {
+                if let Some(python) = &ort {
+                    match ort_ms(python, h, w, repeats) {
+                        Some(ms) => println!("onnxruntime_fcn8s_{w}x{h}_ms: {ms:.1}"),
+                        None => println!("onnxruntime_fcn8s_{w}x{h}_ms: failed"),
+                    }
+                }
+            }
+        }
+    }
+}
+
+fn accuracy() {
+    let device = Device::flex();
+    let model = SegmentationModel::load_default(&device).expect("the built-in model loads");
+    let library = TextureLibrary::load(&TextureSearch::default());
+    let data = SyntheticData { seeds: vec![8950, 8951], frames_per_sequence: 4, ..SyntheticData::default() };
+    let frames = render_synthetic(&data, &library).expect("renders");
+    println!(
+        "heldout_frames: {} (presets {:?}, seeds {:?}, {}x{})",
+        frames.len(),
+        data.presets,
+        data.seeds,
+        data.size[0],
+        data.size[1]
+    );
+    for t in [0usize, 5, 10] {
+        let variant = SegmentationModel { net: model.net.with_crf_iterations(t), card: model.card.clone() };
+        let start = Instant::now();
+        let s = evaluate(&variant, &frames, &device).expect("evaluates").scores();
+        let ms = start.elapsed().as_secs_f64() * 1e3 / frames.len() as f64;
+        println!(
+            "default_crf{t}: pixel_acc {:.4} mean_acc {:.4} miou {:.4} fwiou {:.4} ms_per_frame {ms:.1}",
+            s.pixel_accuracy, s.mean_accuracy, s.mean_iou, s.frequency_weighted_iou
+        );
+    }
+}
+
+fn main() {
+    let parts = env_list("NET_BENCH", "speed,accuracy");
+    if parts.iter().any(|p| p == "accuracy") {
+        accuracy();
+    }
+    if parts.iter().any(|p| p == "speed") {
+        speed();
+    }
+}

@@ -1,0 +1,253 @@
+//! A segmentation model: a network, optionally followed by the CRF-RNN layer, with its model card. Stored as
+//! safetensors (the parameters) beside a TOML card (architecture, classes, input normalisation, training data,
+//! metrics); the default model ships inside the binary.
+
+use std::collections::BTreeMap;
+use std::io::Write;
+use std::path::{Path, PathBuf};
+
+use burn::module::Module;
+use burn::store::{ModuleSnapshot, SafetensorsStore};
+use burn::tensor::activation::softmax;
+use burn::tensor::module::interpolate;
+use burn::tensor::ops::{InterpolateMode, InterpolateOptions};
+use burn::tensor::{Device, Tensor, TensorData};
+use matfusion_core::material::{Material, NUM_MATERIALS};
+use matfusion_core::{ClassProbabilities, Image};
+use serde::{Deserialize, Serialize};
+
+use crate::nets::head::SkipLevel;
+use crate::nets::{Architecture, InputNormalisation, Network};
+use crate::{CrfRnn, CrfRnnConfig, SegmentError};
+
+/// What a model file says about itself.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ModelCard {
+    /// The network.
+    pub architecture: Architecture,
+    /// For the reference VGG FCNs: the head's skip level when it is not the architecture's own (checkpoints of the
+    /// FCN-32s / FCN-16s training stages of an FCN-8s).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub skip_level: Option<SkipLevel>,
+    /// Class names in output order (the 23 MINC materials for matfusion's models).
+    pub classes: Vec<String>,
+    /// How RGB is turned into network input.
+    pub normalisation: InputNormalisation,
+    /// Input size (width, height) the model was trained at and runs at by default.
+    pub input_size: [u32; 2],
+    /// The CRF-RNN layer's settings, when the model has one.
+    pub crf: Option<CrfRnnConfig>,
+    /// What the weights were initialised from and trained on, in plain words.
+    pub trained_on: String,
+    /// What the model will not know.
+    pub limitations: String,
+    /// How it was trained (stages, iterations, hyper-parameters).
+    pub training: String,
+    /// Validation scores (pixel_accuracy, mean_accuracy, mean_iou, fw_iou, …) on named data.
+    pub metrics: BTreeMap<String, f64>,
+}
+
+impl ModelCard {
+    /// A card for a new, untrained model of the 23 materials.
+    pub fn untrained(architecture: Architecture, crf: Option<CrfRnnConfig>, input_size: [u32; 2]) -> Self {
+        ModelCard {
+            architecture,
+            skip_level: None,
+            classes: Material::ALL.iter().map(|m| m.minc_name().to_string()).collect(),
+            normalisation: architecture.normalisation(),
+            input_size,
+            crf,
+            trained_on: "nothing yet".into(),
+            limitations: "untrained".into(),
+            training: String::new(),
+            metrics: BTreeMap::new(),
+        }
+    }
+}
+
+/// Network + optional CRF-RNN.
+#[derive(Module, Debug)]
+pub struct SegmentationNet {
+    /// The FCN.
+    pub network: Network,
+    /// The CRF-RNN layer over the FCN's scores.
+    pub crf: Option<CrfRnn>,
+}
+
+impl SegmentationNet {
+    /// A fresh net for `classes` labels.
+    pub fn new(architecture: Architecture, classes: usize, crf: Option<CrfRnnConfig>, device: &Device) -> Self {
+        SegmentationNet {
+            network: Network::new(architecture, classes, device),
+            crf: crf.map(|config| CrfRnn::new(classes, config, device)),
+        }
+    }
+
+    /// The same net with the CRF-RNN running `iterations` mean-field steps (0 = without the layer).
+    pub fn with_crf_iterations(&self, iterations: usize) -> Self {
+        let crf = match (&self.crf, iterations) {
+            (Some(_), 0) | (None, _) => None,
+            (Some(crf), t) => {
+                let mut crf = crf.clone();
+                crf.config.iterations = t;
+                Some(crf)
+            }
+        };
+        SegmentationNet { network: self.network.clone(), crf }
+    }
+
+    /// Log class probabilities [B, L, H, W] for RGB `image` [B, 3, H, W] (0–255): log-softmax of the FCN scores,
+    /// or log of the CRF-RNN marginals when the net has the layer (the CRF runs at the input's resolution).
+    pub fn log_probabilities(
+        &self,
+        image: Tensor<4>,
+        normalisation: InputNormalisation,
+    ) -> Result<Tensor<4>, SegmentError> {
+        let logits = self.network.forward(normalisation.apply(image.clone()));
+        match &self.crf {
+            Some(crf) => Ok(crf.forward(logits, image)?.clamp_min(1e-8).log()),
+            None => Ok(burn::tensor::activation::log_softmax(logits, 1)),
+        }
+    }
+}
+
+/// A loaded model: the net and its card.
+#[derive(Debug)]
+pub struct SegmentationModel {
+    /// Parameters.
+    pub net: SegmentationNet,
+    /// Description.
+    pub card: ModelCard,
+}
+
+/// The default model's files, committed under `crates/segment/models/`.
+const DEFAULT_WEIGHTS: &[u8] = include_bytes!("../models/default.safetensors");
+const DEFAULT_CARD: &str = include_str!("../models/default.toml");
+
+/// The card beside a weights file: `x.safetensors` → `x.toml`.
+pub fn card_path(weights: &Path) -> PathBuf {
+    weights.with_extension("toml")
+}
+
+impl SegmentationModel {
+    /// The model that ships with matfusion (see its card: `matfusion segment --model default` prints it).
+    pub fn load_default(device: &Device) -> Result<Self, SegmentError> {
+        let card: ModelCard =
+            toml::from_str(DEFAULT_CARD).map_err(|e| SegmentError::Weights(format!("the built-in model card: {e}")))?;
+        Self::from_parts(
+            card,
+            SafetensorsStore::from_bytes(Some(DEFAULT_WEIGHTS.to_vec())),
+            "the built-in model",
+            device,
+        )
+    }
+
+    /// `default` or a `.safetensors` path (with its `.toml` card beside it).
+    pub fn load(spec: &str, device: &Device) -> Result<Self, SegmentError> {
+        if spec == "default" {
+            return Self::load_default(device);
+        }
+        let weights = Path::new(spec);
+        let card_file = card_path(weights);
+        let text = std::fs::read_to_string(&card_file)
+            .map_err(|e| SegmentError::Weights(format!("{}: cannot read the model card: {e}", card_file.display())))?;
+        let card: ModelCard =
+            toml::from_str(&text).map_err(|e| SegmentError::Weights(format!("{}: {e}", card_file.display())))?;
+        if !weights.is_file() {
+            return Err(SegmentError::Weights(format!("{}: no such weights file", weights.display())));
+        }
+        Self::from_parts(card, SafetensorsStore::from_file(weights), &weights.display().to_string(), device)
+    }
+
+    fn from_parts(
+        card: ModelCard,
+        mut store: SafetensorsStore,
+        name: &str,
+        device: &Device,
+    ) -> Result<Self, SegmentError> {
+        if card.classes.is_empty() {
+            return Err(SegmentError::Weights(format!("{name}: the model card lists no classes")));
+        }
+        let mut net = SegmentationNet::new(card.architecture, card.classes.len(), card.crf.clone(), device);
+        if let Some(level) = card.skip_level {
+            net.network = net.network.with_level(level, device);
+        }
+        let result = net.load_from(&mut store).map_err(|e| SegmentError::Weights(format!("{name}: {e}")))?;
+        if !result.missing.is_empty() || !result.errors.is_empty() {
+            return Err(SegmentError::Weights(format!(
+                "{name} does not fit a {} network: missing {:?}, errors {:?}",
+                card.architecture.name(),
+                result.missing.iter().take(5).collect::<Vec<_>>(),
+                result.errors.iter().take(5).collect::<Vec<_>>()
+            )));
+        }
+        Ok(SegmentationModel { net, card })
+    }
+
+    /// Writes `weights` (safetensors) and its card beside it, each atomically.
+    pub fn save(&self, weights: &Path) -> Result<(), SegmentError> {
+        let fail = |e: String| SegmentError::Weights(format!("{}: {e}", weights.display()));
+        let mut store = SafetensorsStore::from_bytes(None);
+        self.net.save_into(&mut store).map_err(|e| fail(e.to_string()))?;
+        let bytes = store.get_bytes().map_err(|e| fail(e.to_string()))?;
+        let card = toml::to_string_pretty(&self.card).map_err(|e| fail(e.to_string()))?;
+        matfusion_io::atomic::write_atomic(weights, |w| w.write_all(&bytes)).map_err(|e| fail(e.to_string()))?;
+        matfusion_io::atomic::write_atomic(&card_path(weights), |w| w.write_all(card.as_bytes()))
+            .map_err(|e| fail(e.to_string()))?;
+        Ok(())
+    }
+
+    /// Class probabilities for an RGB image at the model's input size (`size` overrides it), resized back to the
+    /// image's size. `crf_iterations` overrides the CRF-RNN's T (0 = FCN alone).
+    pub fn predict(
+        &self,
+        rgb: &Image<u8>,
+        size: Option<[u32; 2]>,
+        crf_iterations: Option<usize>,
+        device: &Device,
+    ) -> Result<ClassProbabilities, SegmentError> {
+        let (w, h) = (rgb.width() as usize, rgb.height() as usize);
+        if rgb.channels() != 3 || w == 0 || h == 0 {
+            return Err(SegmentError::Shape(format!("expected an RGB image, got {}x{}x{}", w, h, rgb.channels())));
+        }
+        let [nw, nh] = size.unwrap_or(self.card.input_size).map(|v| v as usize);
+        let image = image_tensor(rgb, device);
+        let image = if [nw, nh] == [w, h] { image } else { resize(image, nh, nw) };
+        let net = match crf_iterations {
+            None => std::borrow::Cow::Borrowed(&self.net),
+            Some(t) => std::borrow::Cow::Owned(self.net.with_crf_iterations(t)),
+        };
+        let log_p = net.log_probabilities(image, self.card.normalisation)?;
+        let probs = softmax(if [nw, nh] == [w, h] { log_p } else { resize(log_p, h, w) }, 1);
+        let classes = self.card.classes.len();
+        let data: Vec<f32> = probs
+            .into_data()
+            .try_to_vec::<f32>()
+            .map_err(|e| SegmentError::Shape(format!("reading probabilities: {e:?}")))?;
+        ClassProbabilities::new(w as u32, h as u32, classes, data)
+            .map_err(|e| SegmentError::Shape(format!("network output: {e}")))
+    }
+
+    /// Whether the model's classes are matfusion's 23 materials in order.
+    pub fn has_material_classes(&self) -> bool {
+        self.card.classes.len() == NUM_MATERIALS
+            && self.card.classes.iter().zip(Material::ALL.iter()).all(|(c, m)| c == m.minc_name())
+    }
+}
+
+/// [1, 3, H, W] tensor of an interleaved RGB image, values 0–255.
+pub fn image_tensor(rgb: &Image<u8>, device: &Device) -> Tensor<4> {
+    let (w, h) = (rgb.width() as usize, rgb.height() as usize);
+    let mut planar = vec![0.0f32; 3 * w * h];
+    for (i, px) in rgb.data().chunks_exact(3).enumerate() {
+        for c in 0..3 {
+            planar[c * w * h + i] = px[c] as f32;
+        }
+    }
+    Tensor::from_data(TensorData::new(planar, [1, 3, h, w]), device)
+}
+
+/// Bilinear resize of [B, C, H, W] to [B, C, h, w] (pixel centres aligned).
+pub fn resize(t: Tensor<4>, h: usize, w: usize) -> Tensor<4> {
+    interpolate(t, InterpolateOptions::new(InterpolateMode::Bilinear).with_output_size([h, w]))
+}
