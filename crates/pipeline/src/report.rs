@@ -83,7 +83,25 @@ fn base64(bytes: &[u8]) -> String {
     out
 }
 
+/// Nearest-neighbour resampling of a label image to `width` × `height` (predictions may be at the network's
+/// resolution, below the camera's).
+fn labels_at_size(labels: &Image<u8>, width: u32, height: u32) -> Image<u8> {
+    if (labels.width(), labels.height()) == (width, height) {
+        return labels.clone();
+    }
+    let mut out = Image::filled(width, height, 1, 0u8);
+    for y in 0..height {
+        let sy = ((y as u64 * labels.height() as u64) / height as u64) as u32;
+        for x in 0..width {
+            let sx = ((x as u64 * labels.width() as u64) / width as u64) as u32;
+            out.pixel_mut(x, y)[0] = labels.pixel(sx, sy)[0];
+        }
+    }
+    out
+}
+
 fn overlay(colour: &Image<u8>, labels: &Image<u8>) -> Image<u8> {
+    let labels = labels_at_size(labels, colour.width(), colour.height());
     let mut out = colour.clone();
     for (px, &l) in out.data_mut().chunks_exact_mut(3).zip(labels.data()) {
         let tint = label_colour(l);
@@ -314,7 +332,7 @@ pub fn write_run_report(
         }
         let Ok(frame) = dataset.frame(record.index) else { continue };
         if let (Some(c), Some(truth), Some(prediction)) = (confusion.as_mut(), &frame.labels, &record.prediction) {
-            c.add_images(prediction, truth)?;
+            c.add_images(&labels_at_size(prediction, truth.width(), truth.height()), truth)?;
         }
         if wanted {
             samples.push(KeyframeSample {

@@ -2,6 +2,7 @@
 
 use matfusion_core::{ClassProbabilities, Error, Result, RgbdFrame, NUM_MATERIALS};
 use matfusion_eval::simulated::{simulated_probabilities, SimulatedSegmenterConfig};
+use matfusion_segment::model::Resolution;
 
 /// A material segmenter run on keyframes (on its own thread, one keyframe at a time).
 pub trait Segmenter: Send {
@@ -40,7 +41,8 @@ impl Segmenter for SimulatedSegmenter {
     }
 }
 
-/// A trained network (`matfusion-segment`) on each keyframe's colour image.
+/// A trained network (`matfusion-segment`) on each keyframe's colour image; probabilities come at the network's
+/// resolution (the map samples them by relative position).
 pub struct NetworkSegmenter {
     model: matfusion_segment::SegmentationModel,
     device: burn::tensor::Device,
@@ -71,7 +73,7 @@ impl Segmenter for NetworkSegmenter {
 
     fn segment(&mut self, frame: &RgbdFrame) -> Result<ClassProbabilities> {
         self.model
-            .predict(&frame.colour, self.input_size, self.crf_iterations, &self.device)
+            .predict_at(&frame.colour, self.input_size, self.crf_iterations, Resolution::Network, &self.device)
             .map_err(|e| Error::Invalid(format!("frame {}: segmentation failed: {e}", frame.index)))
     }
 }

@@ -111,6 +111,15 @@ impl SegmentationNet {
     }
 }
 
+/// Where probabilities are returned.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Resolution {
+    /// At the input image's size.
+    Image,
+    /// At the network's input size.
+    Network,
+}
+
 /// A loaded model: the net and its card.
 #[derive(Debug)]
 pub struct SegmentationModel {
@@ -206,6 +215,19 @@ impl SegmentationModel {
         crf_iterations: Option<usize>,
         device: &Device,
     ) -> Result<ClassProbabilities, SegmentError> {
+        self.predict_at(rgb, size, crf_iterations, Resolution::Image, device)
+    }
+
+    /// As [`SegmentationModel::predict`], with the probabilities at `resolution`: the network's own resolution
+    /// saves the upsampling of all classes where the consumer samples by relative position (the 3D map).
+    pub fn predict_at(
+        &self,
+        rgb: &Image<u8>,
+        size: Option<[u32; 2]>,
+        crf_iterations: Option<usize>,
+        resolution: Resolution,
+        device: &Device,
+    ) -> Result<ClassProbabilities, SegmentError> {
         let (w, h) = (rgb.width() as usize, rgb.height() as usize);
         if rgb.channels() != 3 || w == 0 || h == 0 {
             return Err(SegmentError::Shape(format!("expected an RGB image, got {}x{}x{}", w, h, rgb.channels())));
@@ -218,13 +240,17 @@ impl SegmentationModel {
             Some(t) => std::borrow::Cow::Owned(self.net.with_crf_iterations(t)),
         };
         let log_p = net.log_probabilities(image, self.card.normalisation)?;
-        let probs = softmax(if [nw, nh] == [w, h] { log_p } else { resize(log_p, h, w) }, 1);
+        let (ow, oh) = match resolution {
+            Resolution::Image => (w, h),
+            Resolution::Network => (nw, nh),
+        };
+        let probs = softmax(if [nw, nh] == [ow, oh] { log_p } else { resize(log_p, oh, ow) }, 1);
         let classes = self.card.classes.len();
         let data: Vec<f32> = probs
             .into_data()
             .try_to_vec::<f32>()
             .map_err(|e| SegmentError::Shape(format!("reading probabilities: {e:?}")))?;
-        ClassProbabilities::new(w as u32, h as u32, classes, data)
+        ClassProbabilities::new(ow as u32, oh as u32, classes, data)
             .map_err(|e| SegmentError::Shape(format!("network output: {e}")))
     }
 

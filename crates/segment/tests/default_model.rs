@@ -7,9 +7,10 @@ use matfusion_segment::train::evaluate;
 use matfusion_segment::SegmentationModel;
 use matfusion_synth::{TextureLibrary, TextureSearch};
 
-/// Floors about 0.1 below what the shipped model measured on these frames when it was committed (README).
-const PIXEL_ACCURACY_FLOOR: f64 = 0.70;
-const MEAN_IOU_FLOOR: f64 = 0.40;
+/// Floors about 0.1 below what the shipped model measured on these 20 frames when it was committed (pixel accuracy
+/// 0.950, mean IoU 0.724).
+const PIXEL_ACCURACY_FLOOR: f64 = 0.85;
+const MEAN_IOU_FLOOR: f64 = 0.60;
 
 #[test]
 fn shipped_model_beats_its_floor_on_unseen_synthetic_frames() {
