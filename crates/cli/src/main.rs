@@ -40,6 +40,8 @@ enum Command {
     Segment(commands::segment::SegmentArgs),
     /// Material of each image's centre (MINC-2500 patch protocol): `path: class probability`.
     Classify(commands::segment::ClassifyArgs),
+    /// Import published backbone weights (EfficientNet-Lite0 `.pth`) into a matfusion model file.
+    ImportWeights(commands::import_weights::Args),
     /// Train a material segmentation model (FCN stages, then CRF-RNN end to end) with checkpoints and resume.
     Train(commands::train::Args),
     /// Render a synthetic indoor sequence (TUM folder with material labels), or MINC-style training patches.
@@ -66,6 +68,7 @@ fn main() -> ExitCode {
         Command::EvalSeg(args) => commands::eval_seg::run(&args),
         Command::Segment(args) => commands::segment::segment(&args),
         Command::Classify(args) => commands::segment::classify(&args),
+        Command::ImportWeights(args) => commands::import_weights::run(&args),
         Command::Train(args) => commands::train::run(&args),
         Command::Synth(args) => commands::synth::run(&args),
         Command::Crf(args) => commands::crf::run(&args),

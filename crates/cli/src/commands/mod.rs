@@ -5,6 +5,7 @@ pub mod demo;
 pub mod eval_map;
 pub mod eval_seg;
 pub mod eval_traj;
+pub mod import_weights;
 pub mod info;
 pub mod map;
 pub mod run;
