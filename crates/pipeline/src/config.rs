@@ -23,12 +23,25 @@ impl Default for QueueConfig {
     }
 }
 
+/// Which keyframes go through the segmenter.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Default)]
+#[serde(default, deny_unknown_fields)]
+pub struct SegmentationConfig {
+    /// Segment a keyframe only when at least this many seconds of the recording have passed since the last
+    /// segmented one; the others still add geometry and colour to the map and are counted in the summary
+    /// (`keyframes_not_segmented`). 0 = every keyframe (default). For fast camera motion on small CPUs, where the
+    /// tracker makes more keyframes per second than the network can label.
+    pub min_interval_s: f64,
+}
+
 /// Everything a run is configured by.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Default)]
 #[serde(default, deny_unknown_fields)]
 pub struct PipelineConfig {
     /// Queues.
     pub queues: QueueConfig,
+    /// Keyframe segmentation.
+    pub segmentation: SegmentationConfig,
     /// Tracker.
     pub slam: SlamConfig,
     /// Map.
@@ -40,6 +53,10 @@ impl PipelineConfig {
     pub fn validate(&self) -> Result<()> {
         if self.queues.frames == 0 || self.queues.keyframes == 0 {
             return Err(Error::Invalid("pipeline config: queue lengths must be at least 1".into()));
+        }
+        let interval = self.segmentation.min_interval_s;
+        if !(interval.is_finite() && interval >= 0.0) {
+            return Err(Error::Invalid(format!("pipeline config: segmentation.min_interval_s = {interval}")));
         }
         self.slam.validate().map_err(|e| Error::Invalid(format!("pipeline config: slam: {e}")))?;
         self.map.validate()

@@ -11,7 +11,7 @@ pub mod report;
 pub mod run;
 pub mod segmenter;
 
-pub use config::{PipelineConfig, QueueConfig};
+pub use config::{PipelineConfig, QueueConfig, SegmentationConfig};
 pub use output::write_run;
 pub use report::write_run_report;
 pub use run::{run, Progress, RunResult, RunSummary, Schedule, StageTimes};

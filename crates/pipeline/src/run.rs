@@ -73,6 +73,8 @@ pub struct RunSummary {
     pub dropped_frames: usize,
     /// Frames that could not be read or used, with the reason.
     pub unreadable_frames: Vec<(usize, String)>,
+    /// Keyframes not given to the segmenter because of `segmentation.min_interval_s` (they add geometry only).
+    pub keyframes_not_segmented: usize,
     /// Keyframes whose segmentation failed, with the reason (they add geometry only).
     pub segmentation_failures: Vec<(usize, String)>,
     /// Frames the tracker lost.
@@ -161,6 +163,8 @@ pub fn run(
     let t0 = dataset.timestamp(0);
     let start = Instant::now();
     let dropped = AtomicUsize::new(0);
+    let not_segmented = AtomicUsize::new(0);
+    let min_interval_s = config.segmentation.min_interval_s;
     let mut unreadable = Vec::new();
     let mut tracking_seconds = Vec::new();
     let mut read_seconds = Vec::new();
@@ -178,7 +182,10 @@ pub fn run(
         let dropped = &dropped;
         scope.spawn(move || read_frames(dataset, frames, schedule, t0, start, stop, frame_tx, dropped));
         let segment_map_tx = map_tx.clone();
-        scope.spawn(move || segment_keyframes(segmenter, job_rx, segment_map_tx, prediction_tx));
+        let not_segmented = &not_segmented;
+        scope.spawn(move || {
+            segment_keyframes(segmenter, min_interval_s, not_segmented, job_rx, segment_map_tx, prediction_tx)
+        });
         let mapper = scope.spawn(move || map_keyframes(map, map_rx));
 
         for (index, frame, read_s) in frame_rx {
@@ -260,6 +267,7 @@ pub fn run(
         frames_tracked: trajectory.len(),
         keyframes: stats.keyframes,
         keyframes_labelled: mapper_outcome.labelled,
+        keyframes_not_segmented: not_segmented.load(Ordering::Relaxed),
         dropped_frames: dropped.load(Ordering::Relaxed),
         unreadable_frames: unreadable,
         segmentation_failures,
@@ -334,19 +342,38 @@ fn read_frames(
     }
 }
 
-/// The segmentation worker: probabilities for each keyframe, forwarded with it to the mapper.
+/// The segmentation worker: probabilities for each keyframe due (see `SegmentationConfig::min_interval_s`),
+/// forwarded with it to the mapper; keyframes not due go to the mapper without probabilities and are counted.
 fn segment_keyframes(
     mut segmenter: Option<Box<dyn Segmenter>>,
+    min_interval_s: f64,
+    not_segmented: &AtomicUsize,
     jobs: Receiver<KeyframeJob>,
     map_tx: SyncSender<MapperMessage>,
     predictions: std::sync::mpsc::Sender<(usize, Option<Result<ClassProbabilities>>, f64)>,
 ) {
+    let mut last_segmented: Option<f64> = None;
     for job in jobs {
-        let start = Instant::now();
-        let result = segmenter.as_mut().map(|s| s.segment(&job.frame));
-        let seconds = start.elapsed().as_secs_f64();
-        let probabilities = result.as_ref().and_then(|r| r.as_ref().ok()).cloned();
-        let _ = predictions.send((job.id, result, seconds));
+        let due = last_segmented.is_none_or(|t| job.frame.timestamp - t >= min_interval_s);
+        let probabilities = match segmenter.as_mut() {
+            Some(s) if due => {
+                last_segmented = Some(job.frame.timestamp);
+                let start = Instant::now();
+                let result = s.segment(&job.frame);
+                let seconds = start.elapsed().as_secs_f64();
+                let probabilities = result.as_ref().ok().cloned();
+                let _ = predictions.send((job.id, Some(result), seconds));
+                probabilities
+            }
+            Some(_) => {
+                not_segmented.fetch_add(1, Ordering::Relaxed);
+                None
+            }
+            None => {
+                let _ = predictions.send((job.id, None, 0.0));
+                None
+            }
+        };
         if map_tx.send(MapperMessage::Keyframe(job, probabilities)).is_err() {
             break;
         }

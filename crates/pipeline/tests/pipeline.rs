@@ -99,3 +99,22 @@ fn interruption_and_corrupt_frames_leave_a_complete_map() {
     assert!(!result.map.grid().is_empty());
     assert!(result.map.mesh().triangles.len() > 100);
 }
+
+#[test]
+fn a_segmentation_interval_labels_fewer_keyframes_and_counts_the_rest() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = synthetic_folder(dir.path(), 40);
+    let dataset = open_dataset(&data, &DatasetConfig::default()).unwrap();
+    let mut config = config();
+    config.segmentation.min_interval_s = 1e6;
+    let segmenter = Box::new(SimulatedSegmenter::default());
+    let stop = AtomicBool::new(false);
+    let result = run(dataset.as_ref(), 40, &config, Some(segmenter), Schedule::Offline, &stop, |_| {}).unwrap();
+    let s = &result.summary;
+    assert!(s.keyframes >= 2, "{s:?}");
+    assert_eq!(s.keyframes_labelled, 1, "only the first keyframe is due");
+    assert_eq!(s.keyframes_not_segmented, s.keyframes - 1);
+    assert_eq!(result.keyframes.iter().filter(|k| k.prediction.is_some()).count(), 1);
+    config.segmentation.min_interval_s = f64::NAN;
+    assert!(config.validate().is_err());
+}

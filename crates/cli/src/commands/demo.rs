@@ -35,7 +35,7 @@ pub fn run(args: &Args) -> Result<()> {
         bail!("{}: output folder exists and is not empty", out.display());
     }
     std::fs::create_dir_all(&out)?;
-    let dataset = out.join("dataset");
+    let dataset = out.join(format!("office_seed{DEMO_SEED}"));
     let library = TextureLibrary::load(&TextureSearch::default());
     let config = SynthConfig { preset: Preset::Office, seed: DEMO_SEED, frames: args.frames, ..SynthConfig::default() };
     let sequence = Sequence::new(&config, &library)?;

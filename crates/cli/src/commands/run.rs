@@ -89,6 +89,7 @@ pub fn run(args: &Args) -> Result<()> {
     println!("frames_tracked: {}", s.frames_tracked);
     println!("keyframes: {}", s.keyframes);
     println!("keyframes_labelled: {}", s.keyframes_labelled);
+    println!("keyframes_not_segmented: {}", s.keyframes_not_segmented);
     println!("dropped_frames: {}", s.dropped_frames);
     println!("unreadable_frames: {}", s.unreadable_frames.len());
     println!("lost_frames: {}", s.lost_frames);
