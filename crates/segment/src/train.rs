@@ -100,21 +100,15 @@ pub struct TrainConfig {
 
 impl Default for TrainConfig {
     fn default() -> Self {
-        TrainConfig::preset("cpu-lite").unwrap_or_else(|| unreachable!("the cpu-lite preset exists"))
+        TrainConfig::cpu_lite()
     }
 }
 
 impl TrainConfig {
-    /// Names of [`TrainConfig::preset`].
-    pub const PRESETS: [&'static str; 3] = ["cpu-lite", "cpu-tiny", "seed-gpu"];
-
-    /// `cpu-lite`: the shipped default model's recipe (light net from ImageNet weights, 320×240-scale crops, then
-    /// CRF-RNN end to end). `cpu-tiny`: a few iterations for tests and smoke runs. `seed-gpu`: FCN-8s on VGG-16
-    /// with the reference FCN/CRF-RNN solvers (batch 1, 500×500, unnormalised loss, momentum 0.99,
-    /// learning rates 1e-10 / 1e-12 / 1e-14 for 32s/16s/8s and 1e-13 for CRF-RNN, weight decay 5e-4).
-    pub fn preset(name: &str) -> Option<Self> {
+    /// The `cpu-lite` preset (see [`TrainConfig::preset`]).
+    fn cpu_lite() -> Self {
         let validation = SyntheticData { seeds: vec![8900, 8901], frames_per_sequence: 4, ..SyntheticData::default() };
-        let base = TrainConfig {
+        TrainConfig {
             architecture: Architecture::Lite,
             imagenet_weights: None,
             synthetic: Some(SyntheticData::default()),
@@ -137,7 +131,18 @@ impl TrainConfig {
             checkpoint_every: 100,
             validate_every: 0,
             crf: training_crf(),
-        };
+        }
+    }
+
+    /// Names of [`TrainConfig::preset`].
+    pub const PRESETS: [&'static str; 3] = ["cpu-lite", "cpu-tiny", "seed-gpu"];
+
+    /// `cpu-lite`: the shipped default model's recipe (light net from ImageNet weights, 320×240-scale crops, then
+    /// CRF-RNN end to end). `cpu-tiny`: a few iterations for tests and smoke runs. `seed-gpu`: FCN-8s on VGG-16
+    /// with the reference FCN/CRF-RNN solvers (batch 1, 500×500, unnormalised loss, momentum 0.99,
+    /// learning rates 1e-10 / 1e-12 / 1e-14 for 32s/16s/8s and 1e-13 for CRF-RNN, weight decay 5e-4).
+    pub fn preset(name: &str) -> Option<Self> {
+        let base = TrainConfig::cpu_lite();
         match name {
             "cpu-lite" => Some(base),
             "cpu-tiny" => Some(TrainConfig {

@@ -79,8 +79,14 @@ fn efficientnet_lite0_features_have_strides_8_16_32() {
     assert_eq!(f8.dims(), [2, 40, 28, 25]);
     assert_eq!(f16.dims(), [2, 112, 14, 13]);
     assert_eq!(f32.dims(), [2, 1280, 7, 7]);
-    let outputs = net.forward_all(Tensor::<4>::zeros([1, 3, 64, 64], &device));
+    let input = Tensor::<4>::random([1, 3, 64, 64], Distribution::Uniform(-1.0, 1.0), &device);
+    let outputs = net.forward_all(input.clone());
     assert_eq!(outputs.len(), 1 + 16 + 1);
+    // The three features are the outputs of blocks 4 and 10 and of the head.
+    for (feature, index) in net.forward(input).into_iter().zip([5, 11, 17]) {
+        let diff: f32 = (feature - outputs[index].clone()).abs().max().into_scalar();
+        assert!(diff < 1e-5, "stage output {index}: {diff}");
+    }
 }
 
 #[test]

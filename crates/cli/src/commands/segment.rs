@@ -49,9 +49,14 @@ impl ModelArgs {
         Ok(segmenter)
     }
 
-    fn predict(&self, model: &SegmentationModel, size: Option<[u32; 2]>, path: &Path) -> Result<ClassProbabilities> {
-        let rgb = matfusion_io::images::read_colour(path)?;
-        model.predict(&rgb, size, self.crf_iters, &Device::flex()).with_context(|| format!("{}", path.display()))
+    fn predict(
+        &self,
+        model: &SegmentationModel,
+        size: Option<[u32; 2]>,
+        rgb: &matfusion_core::Image<u8>,
+        path: &Path,
+    ) -> Result<ClassProbabilities> {
+        model.predict(rgb, size, self.crf_iters, &Device::flex()).with_context(|| format!("{}", path.display()))
     }
 }
 
@@ -76,10 +81,10 @@ pub fn segment(args: &SegmentArgs) -> Result<()> {
     let (model, size) = args.model.load()?;
     std::fs::create_dir_all(&args.out).with_context(|| format!("{}", args.out.display()))?;
     for path in &args.images {
-        let probs = args.model.predict(&model, size, path)?;
+        let rgb = matfusion_io::images::read_colour(path)?;
+        let probs = args.model.predict(&model, size, &rgb, path)?;
         let (labels, confidence) = probs.argmax();
         let stem = path.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_else(|| "image".into());
-        let rgb = matfusion_io::images::read_colour(path)?;
         matfusion_io::labels::write_label_png(&args.out.join(format!("{stem}.png")), &labels)?;
         let overlay = matfusion_synth::sequence::label_overlay(&rgb, &labels, 0.55);
         matfusion_io::images::write_png_u8(&args.out.join(format!("{stem}.overlay.png")), &overlay)?;
@@ -118,7 +123,8 @@ pub struct ClassifyArgs {
 pub fn classify(args: &ClassifyArgs) -> Result<()> {
     let (model, size) = args.model.load()?;
     for path in &args.images {
-        let probs = args.model.predict(&model, size, path)?;
+        let rgb = matfusion_io::images::read_colour(path)?;
+        let probs = args.model.predict(&model, size, &rgb, path)?;
         let (class, p) = central_class(&probs);
         let name = Material::from_label(class as u8).map_or(format!("class{class}"), |m| m.minc_name().to_string());
         println!("{}: {name} {p:.4}", path.display());

@@ -112,18 +112,12 @@ impl EfficientNetLite0 {
 
     /// Features at strides 8, 16 and 32 (40, 112 and 1280 channels).
     pub fn forward(&self, x: Tensor<4>) -> [Tensor<4>; 3] {
-        let mut h = relu6(self.stem.forward(x));
-        let (mut f8, mut f16) = (None, None);
-        for (i, block) in self.blocks.iter().enumerate() {
-            h = block.forward(h);
-            if i == STRIDE8_BLOCK {
-                f8 = Some(h.clone());
-            } else if i == STRIDE16_BLOCK {
-                f16 = Some(h.clone());
-            }
-        }
-        let f32 = relu6(self.head.forward(h));
-        // Invariant: the block list always has more than STRIDE16_BLOCK blocks (built from STAGES).
-        [f8.expect("stride-8 block"), f16.expect("stride-16 block"), f32]
+        let run = |h: Tensor<4>, blocks: &[MbConv]| blocks.iter().fold(h, |h, block| block.forward(h));
+        let (to8, rest) = self.blocks.split_at((STRIDE8_BLOCK + 1).min(self.blocks.len()));
+        let (to16, to32) = rest.split_at((STRIDE16_BLOCK - STRIDE8_BLOCK).min(rest.len()));
+        let f8 = run(relu6(self.stem.forward(x)), to8);
+        let f16 = run(f8.clone(), to16);
+        let f32 = relu6(self.head.forward(run(f16.clone(), to32)));
+        [f8, f16, f32]
     }
 }

@@ -44,21 +44,18 @@ impl Vgg16 {
 
     /// pool3 (stride 8, 256 channels), pool4 (stride 16, 512), pool5 (stride 32, 512).
     pub fn forward(&self, x: Tensor<4>) -> [Tensor<4>; 3] {
-        let mut h = x;
-        let mut pools = Vec::with_capacity(5);
-        let mut layer = 0;
-        for &(n, _) in &BLOCKS {
-            for _ in 0..n {
-                h = relu(self.convs[layer].forward(h));
-                layer += 1;
-            }
-            h = self.pool.forward(h);
-            pools.push(h.clone());
-        }
-        let pool5 = pools.pop();
-        let pool4 = pools.pop();
-        let pool3 = pools.pop();
-        // Invariant: BLOCKS has five entries, so five pools were pushed.
-        [pool3.expect("pool3"), pool4.expect("pool4"), pool5.expect("pool5")]
+        // Convolutions 0–1, 2–3, 4–6, 7–9, 10–12 form the five blocks of BLOCKS.
+        let pool1 = self.block(x, 0..2);
+        let pool2 = self.block(pool1, 2..4);
+        let pool3 = self.block(pool2, 4..7);
+        let pool4 = self.block(pool3.clone(), 7..10);
+        let pool5 = self.block(pool4.clone(), 10..13);
+        [pool3, pool4, pool5]
+    }
+
+    /// The convolutions `layers` with ReLU, then the pool.
+    fn block(&self, x: Tensor<4>, layers: std::ops::Range<usize>) -> Tensor<4> {
+        let h = self.convs[layers].iter().fold(x, |h, conv| relu(conv.forward(h)));
+        self.pool.forward(h)
     }
 }
