@@ -20,7 +20,7 @@ struct Cli {
 enum Command {
     /// The built-in default: render a synthetic office, run the whole system with the shipped model, print scores.
     Demo(commands::demo::Args),
-    /// Describe an RGB-D dataset folder (TUM or ICL-NUIM layout): frames, intrinsics, depth validity, ground truth.
+    /// Describe an RGB-D dataset (TUM or ICL-NUIM folder, MCAP or ROS 1 bag): frames, intrinsics, depth, ground truth.
     Info(commands::info::Args),
     /// Trajectory error of an estimate against ground truth (both TUM format): ATE RMSE and RPE, as evo computes them.
     EvalTraj(commands::eval_traj::Args),
@@ -44,6 +44,8 @@ enum Command {
     ImportWeights(commands::import_weights::Args),
     /// Train a material segmentation model (FCN stages, then CRF-RNN end to end) with checkpoints and resume.
     Train(commands::train::Args),
+    /// Write a dataset as a ROS 2 MCAP or ROS 1 bag recording (colour, depth, camera info, ground truth on /tf).
+    Convert(commands::convert::Args),
     /// Render a synthetic indoor sequence (TUM folder with material labels), or MINC-style training patches.
     Synth(commands::synth::Args),
 }
@@ -71,6 +73,7 @@ fn main() -> ExitCode {
         Command::ImportWeights(args) => commands::import_weights::run(&args),
         Command::Train(args) => commands::train::run(&args),
         Command::Synth(args) => commands::synth::run(&args),
+        Command::Convert(args) => commands::convert::run(&args),
         Command::Crf(args) => commands::crf::run(&args),
         Command::Slam(args) => commands::slam::run(&args),
         Command::Run(args) => commands::run::run(&args),

@@ -28,6 +28,72 @@ where
     })
 }
 
+/// A file written in several steps that appears at its target path only when [`PendingFile::commit`] succeeds;
+/// dropped uncommitted (an error, a panic elsewhere), it removes its temporary file.
+pub struct PendingFile {
+    target: PathBuf,
+    tmp: PathBuf,
+    file: Option<BufWriter<File>>,
+}
+
+impl PendingFile {
+    /// Creates the temporary file beside `target`.
+    pub fn create(target: &Path) -> Result<Self> {
+        let tmp = temp_path(target);
+        let file = File::create(&tmp).map_err(|e| Error::io(target, e))?;
+        Ok(PendingFile { target: target.to_path_buf(), tmp, file: Some(BufWriter::new(file)) })
+    }
+
+    /// The target path (for error messages).
+    pub fn target(&self) -> &Path {
+        &self.target
+    }
+
+    /// The open temporary file.
+    pub fn writer(&mut self) -> &mut BufWriter<File> {
+        self.file.as_mut().expect("the file is open until commit")
+    }
+
+    /// Flushes, syncs and renames the file into place.
+    pub fn commit(mut self) -> Result<()> {
+        let mut writer = self.file.take().expect("the file is open until commit");
+        let result = (|| {
+            writer.flush()?;
+            writer.get_ref().sync_all()?;
+            drop(writer);
+            std::fs::rename(&self.tmp, &self.target)
+        })();
+        result.map_err(|e| {
+            let _ = std::fs::remove_file(&self.tmp);
+            Error::io(&self.target, e)
+        })
+    }
+}
+
+impl Write for PendingFile {
+    fn write(&mut self, buf: &[u8]) -> std::io::Result<usize> {
+        self.writer().write(buf)
+    }
+
+    fn flush(&mut self) -> std::io::Result<()> {
+        self.writer().flush()
+    }
+}
+
+impl std::io::Seek for PendingFile {
+    fn seek(&mut self, pos: std::io::SeekFrom) -> std::io::Result<u64> {
+        self.writer().seek(pos)
+    }
+}
+
+impl Drop for PendingFile {
+    fn drop(&mut self) {
+        if self.file.take().is_some() {
+            let _ = std::fs::remove_file(&self.tmp);
+        }
+    }
+}
+
 fn temp_path(path: &Path) -> PathBuf {
     let name = path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
     path.with_file_name(format!(".{name}.tmp{}", std::process::id()))

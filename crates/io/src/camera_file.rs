@@ -116,6 +116,8 @@ pub enum IntrinsicsSource {
     Open3dJson(std::path::PathBuf),
     /// A preset matched by folder name.
     Preset(Preset),
+    /// A recording's `sensor_msgs/CameraInfo` (topic).
+    CameraInfo(String),
 }
 
 impl std::fmt::Display for IntrinsicsSource {
@@ -124,6 +126,7 @@ impl std::fmt::Display for IntrinsicsSource {
             IntrinsicsSource::CameraFile(p) => write!(f, "{}", p.display()),
             IntrinsicsSource::Open3dJson(p) => write!(f, "{} (Open3D JSON)", p.display()),
             IntrinsicsSource::Preset(p) => write!(f, "preset {p:?}"),
+            IntrinsicsSource::CameraInfo(topic) => write!(f, "CameraInfo on {topic}"),
         }
     }
 }

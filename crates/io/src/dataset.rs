@@ -6,7 +6,7 @@ use matfusion_core::{Error, PinholeCamera, Result, RgbdFrame, Trajectory};
 use serde::{Deserialize, Serialize};
 
 use crate::camera_file::IntrinsicsSource;
-use crate::{IclDataset, TumDataset};
+use crate::{IclDataset, RecordingConfig, RecordingFormat, TumDataset};
 
 /// Tunables of the dataset readers.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -17,18 +17,24 @@ pub struct DatasetConfig {
     /// Largest gap between two ground-truth samples across which a pose is interpolated, seconds. Motion capture
     /// runs at 100 Hz; longer gaps are drop-outs, and frames inside them get no ground truth.
     pub max_ground_truth_gap_s: f64,
+    /// Topics and frames of a recording (MCAP, ROS 1 bag).
+    pub recording: RecordingConfig,
 }
 
 impl Default for DatasetConfig {
     fn default() -> Self {
-        DatasetConfig { max_association_diff_s: 0.02, max_ground_truth_gap_s: 0.1 }
+        DatasetConfig {
+            max_association_diff_s: 0.02,
+            max_ground_truth_gap_s: 0.1,
+            recording: RecordingConfig::default(),
+        }
     }
 }
 
 /// What every opened dataset knows about itself.
 #[derive(Debug, Clone)]
 pub struct DatasetHeader {
-    /// The folder it was opened from.
+    /// The folder (or recording file) it was opened from.
     pub root: PathBuf,
     /// The camera of all frames (as stored, before undistortion).
     pub camera: PinholeCamera,
@@ -59,7 +65,7 @@ pub trait Dataset: Send + Sync {
     fn frame(&self, index: usize) -> Result<RgbdFrame>;
     /// Counts of listed colour and depth images before association.
     fn listed_images(&self) -> (usize, usize);
-    /// The source images of pair `index` (colour, depth).
+    /// The source images of pair `index` (colour, depth); for a recording, the recording file.
     fn image_paths(&self, index: usize) -> (PathBuf, PathBuf);
     /// Whether frames carry ground-truth material labels.
     fn has_labels(&self) -> bool {
@@ -96,11 +102,14 @@ pub fn frames(dataset: &dyn Dataset) -> impl Iterator<Item = Result<RgbdFrame>> 
     (0..dataset.len()).map(move |i| dataset.frame(i))
 }
 
-/// Opens the RGB-D sequence in `path`: a TUM folder (`rgb.txt`, `depth.txt`) or an ICL-NUIM/Redwood folder
-/// (`color/` + `depth/`, or such a folder under `RGBD/`).
+/// Opens the RGB-D sequence in `path`: a TUM folder (`rgb.txt`, `depth.txt`), an ICL-NUIM/Redwood folder
+/// (`color/` + `depth/`, or such a folder under `RGBD/`), or a recording (`.mcap`, ROS 1 `.bag`).
 pub fn open_dataset(path: &Path, config: &DatasetConfig) -> Result<Box<dyn Dataset>> {
+    if path.is_file() && RecordingFormat::from_path(path).is_some() {
+        return Ok(Box::new(crate::open_recording(path, config)?));
+    }
     if !path.is_dir() {
-        return Err(Error::format(path, "no such dataset folder"));
+        return Err(Error::format(path, "no such dataset folder or recording (.mcap, .bag)"));
     }
     if path.join("rgb.txt").exists() || path.join("depth.txt").exists() {
         return Ok(Box::new(TumDataset::open(path, config)?));

@@ -118,3 +118,31 @@ fn a_segmentation_interval_labels_fewer_keyframes_and_counts_the_rest() {
     config.segmentation.min_interval_s = f64::NAN;
     assert!(config.validate().is_err());
 }
+
+#[test]
+fn an_mcap_and_a_ros1_bag_of_a_synthetic_sequence_give_the_folders_trajectory() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = synthetic_folder(dir.path(), 40);
+    let folder = open_dataset(&data, &DatasetConfig::default()).unwrap();
+    let stop = AtomicBool::new(false);
+    let trajectory = |dataset: &dyn matfusion_io::Dataset| {
+        let result = run(dataset, 40, &config(), None, Schedule::Offline, &stop, |_| {}).unwrap();
+        assert_eq!(result.summary.frames_tracked, 40);
+        assert!(result.summary.ate_rmse_m.expect("ground truth") < 0.02, "{:?}", result.summary);
+        result.trajectory
+    };
+    let expected = trajectory(folder.as_ref());
+    for name in ["office.mcap", "office.bag"] {
+        let path = dir.path().join(name);
+        matfusion_io::write_recording(folder.as_ref(), &path, usize::MAX, |_| {}).unwrap();
+        let recording = open_dataset(&path, &DatasetConfig::default()).unwrap();
+        let got = trajectory(recording.as_ref());
+        assert_eq!(got.len(), expected.len(), "{name}");
+        for ((i, ta, a), (j, tb, b)) in expected.iter().zip(&got) {
+            assert_eq!(i, j, "{name}");
+            assert!((ta - tb).abs() < 1e-6, "{name}: frame {i} at {ta} vs {tb}");
+            assert!((a.translation.vector - b.translation.vector).norm() < 1e-9, "{name}: frame {i}");
+            assert!(a.rotation.angle_to(&b.rotation) < 1e-9, "{name}: frame {i}");
+        }
+    }
+}

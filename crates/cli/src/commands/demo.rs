@@ -49,7 +49,7 @@ pub fn run(args: &Args) -> Result<()> {
     let run_dir = out.join("run");
     println!("# matfusion run on a synthetic office (seed {DEMO_SEED}, {} frames)", args.frames);
     run::run(&run::Args {
-        dataset: dataset.clone(),
+        input: super::DatasetArgs::folder(dataset.clone()),
         out: run_dir.clone(),
         config: Some(pipeline_config),
         realtime: false,

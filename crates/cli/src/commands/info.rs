@@ -1,17 +1,15 @@
 //! `matfusion info DATASET`.
 
-use std::path::PathBuf;
-
 use anyhow::Result;
 use matfusion_core::material::NUM_MATERIALS;
 use matfusion_core::Material;
-use matfusion_io::{open_dataset, DatasetConfig};
 
 /// Arguments of `info`.
 #[derive(clap::Args)]
 pub struct Args {
-    /// Dataset folder (TUM: rgb.txt + depth.txt; ICL-NUIM: color/ + depth/ or RGBD/).
-    dataset: PathBuf,
+    /// The dataset.
+    #[command(flatten)]
+    input: super::DatasetArgs,
     /// Frames whose depth is decoded to measure validity, spread evenly over the sequence (0: all).
     #[arg(long, default_value_t = 30)]
     depth_samples: usize,
@@ -19,7 +17,7 @@ pub struct Args {
 
 /// Prints a description of the dataset.
 pub fn run(args: &Args) -> Result<()> {
-    let dataset = open_dataset(&args.dataset, &DatasetConfig::default())?;
+    let dataset = args.input.open()?;
     let n = dataset.len();
     let samples = if args.depth_samples == 0 { n } else { args.depth_samples.min(n) };
     let mut valid_sum = 0.0;

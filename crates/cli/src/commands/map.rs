@@ -10,7 +10,7 @@ use anyhow::{Context, Result};
 use matfusion_core::frame::UndistortMap;
 use matfusion_core::{ClassProbabilities, StampedPose, Trajectory, NUM_MATERIALS};
 use matfusion_eval::simulated::{simulated_probabilities, SimulatedSegmenterConfig};
-use matfusion_io::{open_dataset, read_tum_trajectory, write_tum_trajectory, DatasetConfig};
+use matfusion_io::{read_tum_trajectory, write_tum_trajectory};
 use matfusion_map::{
     regularise, write_keyframes, write_map_folder, DepthView, KeyframeRecord, MapConfig, MapCrfConfig, SemanticMap,
 };
@@ -24,8 +24,9 @@ use super::{progress_bar, LabelSource};
 /// Arguments of `map`.
 #[derive(clap::Args)]
 pub struct Args {
-    /// Dataset folder (TUM RGB-D or ICL-NUIM layout, or `matfusion synth` output).
-    dataset: PathBuf,
+    /// The dataset.
+    #[command(flatten)]
+    input: super::DatasetArgs,
     /// Output folder (must not exist or be empty; written completely or not at all).
     #[arg(long)]
     out: PathBuf,
@@ -66,15 +67,15 @@ pub fn run(args: &Args) -> Result<()> {
     }
     config.validate()?;
     anyhow::ensure!(args.keyframe_every > 0, "--keyframe-every must be at least 1");
-    let dataset = open_dataset(&args.dataset, &DatasetConfig::default())?;
+    let dataset = args.input.open()?;
     let poses: Trajectory = match &args.trajectory {
         Some(path) => read_tum_trajectory(path)?,
         None => dataset.ground_truth().cloned().with_context(|| {
-            format!("{}: no ground truth; give the poses with --trajectory", args.dataset.display())
+            format!("{}: no ground truth; give the poses with --trajectory", args.input.dataset.display())
         })?,
     };
     if args.semantics == LabelSource::Simulated && !dataset.has_labels() {
-        anyhow::bail!("{}: --semantics simulated needs a dataset with label images", args.dataset.display());
+        anyhow::bail!("{}: --semantics simulated needs a dataset with label images", args.input.dataset.display());
     }
     let frames = args.max_frames.map_or(dataset.len(), |n| n.min(dataset.len()));
     let mut map = SemanticMap::new(config.clone(), NUM_MATERIALS)?;
@@ -126,7 +127,7 @@ pub fn run(args: &Args) -> Result<()> {
         integrate_ms.push(start.elapsed().as_secs_f64() * 1e3);
     }
     bar.finish_and_clear();
-    anyhow::ensure!(!used_poses.is_empty(), "{}: no frame has a pose", args.dataset.display());
+    anyhow::ensure!(!used_poses.is_empty(), "{}: no frame has a pose", args.input.dataset.display());
     let crf_voxels = if args.crf { Some(regularise(&mut map, &MapCrfConfig::default())?) } else { None };
     let written = write_folder_atomically(&args.out, |dir| {
         let written = write_map_folder(dir, &map)?;

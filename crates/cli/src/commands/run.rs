@@ -6,7 +6,6 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 
 use anyhow::Result;
-use matfusion_io::{open_dataset, DatasetConfig};
 use matfusion_pipeline::{
     run as run_pipeline, write_run, write_run_report, PipelineConfig, Schedule, Segmenter, SimulatedSegmenter,
 };
@@ -18,8 +17,9 @@ use super::{progress_bar, LabelSource};
 /// Arguments of `run`.
 #[derive(clap::Args)]
 pub struct Args {
-    /// Dataset folder (TUM RGB-D or ICL-NUIM layout, or `matfusion synth` output).
-    pub(crate) dataset: PathBuf,
+    /// The dataset.
+    #[command(flatten)]
+    pub(crate) input: super::DatasetArgs,
     /// Output folder (must not exist or be empty).
     #[arg(long)]
     pub(crate) out: PathBuf,
@@ -47,14 +47,14 @@ pub fn run(args: &Args) -> Result<()> {
         None => PipelineConfig::default(),
     };
     config.validate()?;
-    let dataset = open_dataset(&args.dataset, &DatasetConfig::default())?;
+    let dataset = args.input.open()?;
     let segmenter: Option<Box<dyn Segmenter>> = match args.segmenter {
         LabelSource::None => None,
         LabelSource::Simulated => {
             anyhow::ensure!(
                 dataset.has_labels(),
                 "{}: --segmenter simulated needs label images",
-                args.dataset.display()
+                args.input.dataset.display()
             );
             Some(Box::new(SimulatedSegmenter { seed: 7000, ..Default::default() }))
         }

@@ -5,7 +5,7 @@ use std::path::{Path, PathBuf};
 use anyhow::{Context, Result};
 use matfusion_core::{StampedPose, Trajectory};
 use matfusion_eval::{absolute_trajectory_error, relative_pose_error};
-use matfusion_io::{open_dataset, write_tum_trajectory, DatasetConfig};
+use matfusion_io::write_tum_trajectory;
 use matfusion_slam::{run_sequence, RunReport, Slam, SlamConfig};
 
 use super::progress_bar;
@@ -13,8 +13,9 @@ use super::progress_bar;
 /// Arguments of `slam`.
 #[derive(clap::Args)]
 pub struct Args {
-    /// Dataset folder (TUM RGB-D or ICL-NUIM layout).
-    dataset: PathBuf,
+    /// The dataset.
+    #[command(flatten)]
+    input: super::DatasetArgs,
     /// Where to write the trajectory (TUM format: timestamp tx ty tz qx qy qz qw, `world_from_camera`).
     #[arg(long)]
     out: PathBuf,
@@ -50,7 +51,7 @@ pub fn run(args: &Args) -> Result<()> {
     if args.no_loops {
         config.loops.enabled = false;
     }
-    let dataset = open_dataset(&args.dataset, &DatasetConfig::default())?;
+    let dataset = args.input.open()?;
     let frames = args.max_frames.map_or(dataset.len(), |n| n.min(dataset.len()));
     let mut slam = Slam::new(config, dataset.header().camera)?;
     let bar = progress_bar(frames, "tracking");
@@ -59,7 +60,7 @@ pub fn run(args: &Args) -> Result<()> {
     if report.trajectory.is_empty() {
         anyhow::bail!(
             "{}: no frame could be tracked ({} skipped without depth)",
-            args.dataset.display(),
+            args.input.dataset.display(),
             report.stats.skipped_frames
         );
     }
