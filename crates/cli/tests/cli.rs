@@ -50,6 +50,7 @@ fn every_command_has_help() {
         "classify",
         "train",
         "import-weights",
+        "convert",
     ] {
         let out = matfusion(&[command, "--help"]);
         assert!(out.status.success());
@@ -352,6 +353,30 @@ fn slam_writes_a_trajectory_and_reports_its_error() {
     let eval = matfusion(&["eval-traj", gt.to_str().unwrap(), out_path.to_str().unwrap()]);
     let again: f64 = value(&String::from_utf8_lossy(&eval.stdout), "ate_rmse_m").parse().unwrap();
     assert!((again - ate).abs() < 1e-5, "{again} vs {ate}");
+}
+
+#[test]
+fn convert_writes_recordings_that_info_and_slam_read() {
+    let Some(dir) = shared("tum_fr1_rpy_head") else { return };
+    let tmp = tempfile::tempdir().unwrap();
+    let bag = tmp.path().join("head.bag");
+    let out = matfusion(&["convert", dir.to_str().unwrap(), "--out", bag.to_str().unwrap(), "--max-frames", "40"]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    assert_eq!(value(&String::from_utf8_lossy(&out.stdout), "frames"), "40");
+    let out = matfusion(&["info", bag.to_str().unwrap()]);
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    assert_eq!(value(&stdout, "frames"), "40");
+    assert_eq!(value(&stdout, "intrinsics"), "fx=517.3 fy=516.5 cx=318.6 cy=255.3");
+    assert_eq!(value(&stdout, "intrinsics_source"), "CameraInfo on /camera/rgb/camera_info");
+    assert_eq!(value(&stdout, "frames_with_ground_truth"), "40");
+    let traj = tmp.path().join("traj.txt");
+    let out = matfusion(&["slam", bag.to_str().unwrap(), "--out", traj.to_str().unwrap()]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let ate: f64 = value(&String::from_utf8_lossy(&out.stdout), "ate_rmse_m").parse().unwrap();
+    assert!(ate < 0.03, "ATE {ate} over 40 frames of the bag");
+    let wrong = matfusion(&["info", bag.to_str().unwrap(), "--colour-topic", "/camera/nope"]);
+    assert_one_line_error(&wrong, "no image topic /camera/nope");
 }
 
 #[test]
