@@ -117,6 +117,17 @@ pub fn label_colour(label: u8) -> [u8; 3] {
     Material::from_label(label).map_or(UNKNOWN_COLOUR, Material::colour)
 }
 
+/// The colour image with each pixel's material colour blended over it with `opacity` (labels of the same size).
+pub fn label_overlay(colour: &crate::Image<u8>, labels: &crate::Image<u8>, opacity: f32) -> crate::Image<u8> {
+    let mut out = colour.clone();
+    for (px, &l) in out.data_mut().chunks_exact_mut(3).zip(labels.data()) {
+        for (v, t) in px.iter_mut().zip(label_colour(l)) {
+            *v = (*v as f32 * (1.0 - opacity) + t as f32 * opacity).round() as u8;
+        }
+    }
+    out
+}
+
 const MINC_NAMES: [&str; NUM_MATERIALS] = [
     "brick",
     "carpet",

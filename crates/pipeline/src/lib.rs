@@ -8,11 +8,15 @@
 pub mod config;
 pub mod output;
 pub mod report;
+#[cfg(feature = "rerun")]
+pub mod rerun_log;
 pub mod run;
 pub mod segmenter;
 
 pub use config::{PipelineConfig, QueueConfig, SegmentationConfig};
 pub use output::write_run;
 pub use report::write_run_report;
+#[cfg(feature = "rerun")]
+pub use rerun_log::write_rerun;
 pub use run::{run, Progress, RunResult, RunSummary, Schedule, StageTimes};
 pub use segmenter::{NetworkSegmenter, Segmenter, SimulatedSegmenter};

@@ -7,7 +7,7 @@ use std::fmt::Write as _;
 use std::path::Path;
 
 use matfusion_core::alignment::umeyama;
-use matfusion_core::material::{label_colour, Material, NUM_MATERIALS};
+use matfusion_core::material::{label_overlay, Material, NUM_MATERIALS};
 use matfusion_core::{Error, Image, Pose, Result, Trajectory};
 use matfusion_eval::segmentation::ConfusionMatrix;
 use matfusion_io::atomic::write_atomic;
@@ -95,18 +95,6 @@ fn labels_at_size(labels: &Image<u8>, width: u32, height: u32) -> Image<u8> {
         for x in 0..width {
             let sx = ((x as u64 * labels.width() as u64) / width as u64) as u32;
             out.pixel_mut(x, y)[0] = labels.pixel(sx, sy)[0];
-        }
-    }
-    out
-}
-
-fn overlay(colour: &Image<u8>, labels: &Image<u8>) -> Image<u8> {
-    let labels = labels_at_size(labels, colour.width(), colour.height());
-    let mut out = colour.clone();
-    for (px, &l) in out.data_mut().chunks_exact_mut(3).zip(labels.data()) {
-        let tint = label_colour(l);
-        for c in 0..3 {
-            px[c] = (px[c] as f32 * 0.45 + tint[c] as f32 * 0.55).round() as u8;
         }
     }
     out
@@ -280,7 +268,9 @@ td,th{{border:1px solid #ccc;padding:3px 8px;text-align:right}} th{{background:#
         html.push_str("<h2>Keyframes</h2>");
         for k in &input.samples {
             let shown = match &k.prediction {
-                Some(labels) => overlay(&k.colour, labels),
+                Some(labels) => {
+                    label_overlay(&k.colour, &labels_at_size(labels, k.colour.width(), k.colour.height()), 0.55)
+                }
                 None => k.colour.clone(),
             };
             let _ = write!(

@@ -347,19 +347,7 @@ fn half_size(image: &Image<u8>) -> Image<u8> {
     out
 }
 
-/// The colour image with each pixel's material colour blended over it.
-pub fn label_overlay(colour: &Image<u8>, labels: &Image<u8>, opacity: f32) -> Image<u8> {
-    let mut out = colour.clone();
-    for y in 0..colour.height() {
-        for x in 0..colour.width() {
-            let tint = matfusion_core::material::label_colour(labels.pixel(x, y)[0]);
-            for (c, v) in out.pixel_mut(x, y).iter_mut().enumerate() {
-                *v = (*v as f32 * (1.0 - opacity) + tint[c] as f32 * opacity).round() as u8;
-            }
-        }
-    }
-    out
-}
+pub use matfusion_core::material::label_overlay;
 
 /// Writes a PNG with `count` frames spread over the sequence: colour (half size) beside its label overlay.
 pub fn write_contact_sheet(sequence: &Sequence, count: usize, path: &Path) -> Result<()> {

@@ -56,6 +56,7 @@ pub fn run(args: &Args) -> Result<()> {
         segmenter: LabelSource::Network,
         model: args.model.clone(),
         max_frames: None,
+        rerun: None,
     })?;
     println!("# scores against the scene's ground truth");
     eval_map::run(&eval_map::Args { map_dir: run_dir.clone(), dataset, tolerance: 0.05 })?;

@@ -38,6 +38,10 @@ pub struct Args {
     /// Use only the first N frames.
     #[arg(long)]
     pub(crate) max_frames: Option<usize>,
+    /// Also write the run as a Rerun recording (camera, keyframe images with material labels, map points by
+    /// material). Needs a build with `--features rerun`.
+    #[arg(long)]
+    pub(crate) rerun: Option<PathBuf>,
 }
 
 /// Runs the pipeline and writes its outputs; Ctrl-C stops reading and writes what was built so far.
@@ -60,6 +64,11 @@ pub fn run(args: &Args) -> Result<()> {
         }
         LabelSource::Network => Some(Box::new(args.model.segmenter()?)),
     };
+    if args.rerun.is_some() && !cfg!(feature = "rerun") {
+        anyhow::bail!(
+            "--rerun: this matfusion was built without Rerun support (cargo build --release --features rerun)"
+        );
+    }
     if args.out.exists() && std::fs::read_dir(&args.out)?.next().is_some() {
         anyhow::bail!("{}: output folder exists and is not empty", args.out.display());
     }
@@ -84,6 +93,11 @@ pub fn run(args: &Args) -> Result<()> {
         write_run_report(&dir.join("report.html"), &result, written.material_areas_m2, dataset.as_ref())?;
         Ok(written)
     })?;
+    #[cfg(feature = "rerun")]
+    if let Some(path) = &args.rerun {
+        matfusion_pipeline::write_rerun(path, &result, dataset.as_ref())?;
+        println!("rerun: {}", path.display());
+    }
     let s = &result.summary;
     println!("frames: {}", s.frames);
     println!("frames_tracked: {}", s.frames_tracked);

@@ -86,7 +86,7 @@ pub fn segment(args: &SegmentArgs) -> Result<()> {
         let (labels, confidence) = probs.argmax();
         let stem = path.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_else(|| "image".into());
         matfusion_io::labels::write_label_png(&args.out.join(format!("{stem}.png")), &labels)?;
-        let overlay = matfusion_synth::sequence::label_overlay(&rgb, &labels, 0.55);
+        let overlay = matfusion_core::material::label_overlay(&rgb, &labels, 0.55);
         matfusion_io::images::write_png_u8(&args.out.join(format!("{stem}.overlay.png")), &overlay)?;
         if args.probs {
             let (w, h, l) = (probs.width() as usize, probs.height() as usize, probs.classes());
