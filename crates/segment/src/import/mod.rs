@@ -4,3 +4,4 @@
 pub mod caffe;
 pub mod efficientnet;
 pub mod torch_legacy;
+pub mod vgg_safetensors;
