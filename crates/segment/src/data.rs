@@ -116,6 +116,85 @@ pub fn load_label_folder(dir: &Path) -> Result<Vec<LabelledImage>, SegmentError>
     Ok(images)
 }
 
+/// MINC-2500-style material patches: `ROOT/images/<class>/<file>` with the class named as MINC does (`brick`,
+/// `polishedstone`, …), optionally restricted to a split list `ROOT/labels/<split>.txt` (`images/brick/brick_000001.jpg`
+/// per line), as MINC-2500 ships them and `matfusion synth --patches` writes them.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
+pub struct PatchData {
+    /// Dataset roots.
+    pub folders: Vec<std::path::PathBuf>,
+    /// Split list name (`train1`); all images when absent.
+    pub split: Option<String>,
+    /// Side of the square training crops (MINC's patches are 362 px; the seed trains at 224).
+    pub size: u32,
+}
+
+impl Default for PatchData {
+    fn default() -> Self {
+        PatchData { folders: Vec::new(), split: Some("train1".into()), size: 224 }
+    }
+}
+
+/// Patches listed but not decoded: MINC-2500 is 57 500 images of 362² (22 GB as pixels), so a batch decodes its own.
+#[derive(Debug, Clone, Default)]
+pub struct PatchSet {
+    /// (image, class label) pairs.
+    pub items: Vec<(std::path::PathBuf, u8)>,
+}
+
+impl PatchSet {
+    /// Lists the patches of every folder of `data`; unknown class folders and missing split files are errors.
+    pub fn open(data: &PatchData) -> Result<Self, SegmentError> {
+        let class_of =
+            |name: &str| matfusion_core::Material::ALL.iter().find(|m| m.minc_name() == name).map(|m| m.label());
+        let mut items = Vec::new();
+        for root in &data.folders {
+            let relative: Vec<String> = match &data.split {
+                Some(split) => {
+                    let list = root.join("labels").join(format!("{split}.txt"));
+                    let text = std::fs::read_to_string(&list)
+                        .map_err(|e| SegmentError::Data(format!("{}: {e}", list.display())))?;
+                    text.lines().map(str::trim).filter(|l| !l.is_empty()).map(String::from).collect()
+                }
+                None => {
+                    let images = root.join("images");
+                    let mut all = Vec::new();
+                    let classes = std::fs::read_dir(&images)
+                        .map_err(|e| SegmentError::Data(format!("{}: {e}", images.display())))?;
+                    for class in classes.filter_map(|e| e.ok()).filter(|e| e.path().is_dir()) {
+                        let name = class.file_name().to_string_lossy().into_owned();
+                        for file in std::fs::read_dir(class.path()).into_iter().flatten().filter_map(|e| e.ok()) {
+                            all.push(format!("images/{name}/{}", file.file_name().to_string_lossy()));
+                        }
+                    }
+                    all.sort();
+                    all
+                }
+            };
+            for line in relative {
+                let class = line.split('/').nth(1).unwrap_or_default();
+                let label = class_of(class).ok_or_else(|| {
+                    SegmentError::Data(format!("{}: {line}: `{class}` is not a MINC class", root.display()))
+                })?;
+                items.push((root.join(&line), label));
+            }
+        }
+        if items.is_empty() {
+            return Err(SegmentError::Data(format!("no patches in {:?}", data.folders)));
+        }
+        Ok(PatchSet { items })
+    }
+
+    /// Decodes patch `i` as a labelled image whose every pixel carries the patch's class.
+    pub fn load(&self, i: usize) -> Result<LabelledImage, SegmentError> {
+        let (path, label) = &self.items[i];
+        let rgb = matfusion_io::images::read_colour(path).map_err(|e| SegmentError::Data(e.to_string()))?;
+        let labels = Image::filled(rgb.width(), rgb.height(), 1, *label);
+        Ok(LabelledImage { rgb, labels })
+    }
+}
+
 /// Random augmentation of training crops.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default)]

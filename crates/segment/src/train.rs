@@ -1,6 +1,7 @@
-//! Training (`matfusion train --config FILE`): the seed's stages — FCN-32s → 16s → 8s (for VGG-16; the light
-//! network is FCN-8s-style from the start), then the net with the CRF-RNN layer end to end — with SGD, momentum
-//! and weight decay, checkpoints and resume, validation scores to a CSV and the final confusion matrix.
+//! Training (`matfusion train --config FILE`): the seed's stages — patch fine-tuning of the backbone classifier on
+//! MINC-style patches, FCN-32s → 16s → 8s (for VGG-16; the light network is FCN-8s-style from the start), then the
+//! net with the CRF-RNN layer end to end — with SGD, momentum and weight decay, checkpoints and resume, validation
+//! scores to a CSV and the final confusion matrix.
 
 use std::io::Write;
 use std::path::{Path, PathBuf};
@@ -17,7 +18,7 @@ use matfusion_eval::segmentation::{ConfusionMatrix, SegmentationScores};
 use matfusion_synth::rng::Rng;
 use serde::{Deserialize, Serialize};
 
-use crate::data::{make_batch, Augmentation, LabelledImage, SyntheticData, IGNORE};
+use crate::data::{make_batch, Augmentation, LabelledImage, PatchData, PatchSet, SyntheticData, IGNORE};
 use crate::import::efficientnet::load_efficientnet_lite0;
 use crate::import::torch_legacy::read_legacy_checkpoint;
 use crate::model::{ModelCard, SegmentationModel, SegmentationNet};
@@ -48,6 +49,10 @@ pub struct Stage {
     pub gradient_clip_norm: f32,
     /// Mean loss over labelled pixels (true) or their sum (false, as the reference Caffe FCN solvers).
     pub normalise_loss: bool,
+    /// Patch fine-tuning: batches of [`TrainConfig::patches`], one label per patch, the class scores averaged over
+    /// the patch (global average pooling: the FCN read as a patch classifier, so the backbone and the scoring layer
+    /// learn what MINC's patch CNN learns before the segmentation stages).
+    pub patches: bool,
 }
 
 impl Default for Stage {
@@ -62,6 +67,7 @@ impl Default for Stage {
             weight_decay: 5e-4,
             gradient_clip_norm: 1.0,
             normalise_loss: true,
+            patches: false,
         }
     }
 }
@@ -78,6 +84,8 @@ pub struct TrainConfig {
     pub synthetic: Option<SyntheticData>,
     /// Folders of `rgb/` + `labels/` pairs added to the training set.
     pub folders: Vec<PathBuf>,
+    /// MINC-2500-style patches for stages with `patches = true`.
+    pub patches: Option<PatchData>,
     /// Synthetic validation frames (use seeds that training does not).
     pub validation: SyntheticData,
     /// Training crop (width, height).
@@ -113,6 +121,7 @@ impl TrainConfig {
             imagenet_weights: None,
             synthetic: Some(SyntheticData::default()),
             folders: Vec::new(),
+            patches: None,
             validation,
             crop: [224, 224],
             batch_size: 8,
@@ -176,6 +185,7 @@ impl TrainConfig {
                     weight_decay: 5e-4,
                     gradient_clip_norm: 0.0,
                     normalise_loss: false,
+                    patches: false,
                 };
                 Some(TrainConfig {
                     architecture: Architecture::Fcn8s,
@@ -241,6 +251,9 @@ impl TrainConfig {
             if s.level.is_some() && matches!(self.architecture, Architecture::Lite | Architecture::Fcn8sSlim) {
                 return bad(format!("stage {}: skip levels apply to the reference VGG FCNs only", s.name));
             }
+            if s.patches && (self.patches.is_none() || s.crf_iterations > 0) {
+                return bad(format!("stage {}: a patch stage needs [patches] data and no CRF-RNN", s.name));
+            }
         }
         Ok(())
     }
@@ -304,6 +317,27 @@ pub fn nll_loss(log_p: Tensor<4>, labels: Tensor<3, Int>, normalise: bool) -> Te
     }
 }
 
+/// Patch classification loss: the class scores `logits` [B, L, H, W] averaged over each patch, then the negative
+/// log-likelihood of the patch's class `labels` [B], averaged over the batch.
+pub fn patch_nll_loss(logits: Tensor<4>, labels: Tensor<1, Int>) -> Tensor<1> {
+    let [b, l, _, _] = logits.dims();
+    let pooled: Tensor<2> = logits.mean_dim(3).mean_dim(2).reshape([b, l]);
+    let log_p = burn::tensor::activation::log_softmax(pooled, 1);
+    let picked: Tensor<2> = log_p.gather(1, labels.unsqueeze_dim::<2>(1));
+    picked.mean().neg()
+}
+
+/// The images of a training run: labelled frames, validation frames, and the patches of patch stages.
+#[derive(Debug, Clone, Default)]
+pub struct TrainingData {
+    /// Training images (segmentation stages).
+    pub images: Vec<LabelledImage>,
+    /// Validation images.
+    pub validation: Vec<LabelledImage>,
+    /// Patches (patch stages), decoded per batch.
+    pub patches: Option<PatchSet>,
+}
+
 /// Scores of `model` on `images` at their own size.
 pub fn evaluate(
     model: &SegmentationModel,
@@ -334,23 +368,28 @@ fn csv_row(
     .map_err(|e| SegmentError::Data(format!("metrics.csv: {e}")))
 }
 
-/// Runs `config` with training images `train` and validation images `validation`, writing into `out`:
+/// Runs `config` on `data`, writing into `out`:
 /// `checkpoint.safetensors`/`.toml` + `resume.toml` while running, `metrics.csv`, `confusion.csv`, and the final
 /// `model.safetensors` + `model.toml`. An existing `resume.toml` in `out` continues from its stage and iteration
 /// (momentum restarts from zero). `stop` is polled between iterations (Ctrl-C: a checkpoint is written).
 pub fn train(
     config: &TrainConfig,
     card_template: ModelCard,
-    train: &[LabelledImage],
-    validation: &[LabelledImage],
+    data: &TrainingData,
     out: &Path,
     stop: &std::sync::atomic::AtomicBool,
     mut progress: impl FnMut(TrainProgress),
 ) -> Result<TrainReport, SegmentError> {
     config.validate()?;
+    let (train, validation) = (&data.images[..], &data.validation[..]);
     if train.is_empty() || validation.is_empty() {
         return Err(SegmentError::Data("no training or no validation images".into()));
     }
+    let patches = match (&data.patches, config.stages.iter().any(|s| s.patches)) {
+        (Some(p), true) if !p.items.is_empty() => Some(p),
+        (_, true) => return Err(SegmentError::Data("a patch stage but no patches".into())),
+        _ => None,
+    };
     std::fs::create_dir_all(out).map_err(|e| SegmentError::Data(format!("{}: {e}", out.display())))?;
     let device = Device::flex().autodiff();
     let inference_device = Device::flex();
@@ -423,12 +462,30 @@ pub fn train(
         let mut rng = Rng::derive(config.seed, (si * 1_000_003 + first) as u64);
         let started = Instant::now();
         for it in first..stage.iterations {
-            let indices: Vec<usize> = (0..config.batch_size).map(|_| rng.below(train.len())).collect();
-            let batch = make_batch(train, &indices, crop, Some(&config.augmentation), &mut rng);
-            let [b, h, w] = batch.shape;
-            let rgb = Tensor::<4>::from_data(TensorData::new(batch.rgb, [b, 3, h, w]), &device);
-            let labels = Tensor::<3, Int>::from_data(TensorData::new(batch.labels, [b, h, w]), &device);
-            let loss = nll_loss(net.log_probabilities(rgb, card_template.normalisation)?, labels, stage.normalise_loss);
+            let (loss, b) = match patches.filter(|_| stage.patches) {
+                Some(set) => {
+                    let side = config.patches.as_ref().map_or(224, |p| p.size) as usize;
+                    let picked: Vec<usize> = (0..config.batch_size).map(|_| rng.below(set.items.len())).collect();
+                    let loaded = picked.iter().map(|&i| set.load(i)).collect::<Result<Vec<_>, _>>()?;
+                    let all: Vec<usize> = (0..loaded.len()).collect();
+                    let batch = make_batch(&loaded, &all, [side, side], Some(&config.augmentation), &mut rng);
+                    let [b, h, w] = batch.shape;
+                    let rgb = Tensor::<4>::from_data(TensorData::new(batch.rgb, [b, 3, h, w]), &device);
+                    let classes: Vec<i64> = picked.iter().map(|&i| set.items[i].1 as i64).collect();
+                    let labels = Tensor::<1, Int>::from_data(TensorData::new(classes, [b]), &device);
+                    let logits = net.network.forward(card_template.normalisation.apply(rgb));
+                    (patch_nll_loss(logits, labels), b)
+                }
+                None => {
+                    let indices: Vec<usize> = (0..config.batch_size).map(|_| rng.below(train.len())).collect();
+                    let batch = make_batch(train, &indices, crop, Some(&config.augmentation), &mut rng);
+                    let [b, h, w] = batch.shape;
+                    let rgb = Tensor::<4>::from_data(TensorData::new(batch.rgb, [b, 3, h, w]), &device);
+                    let labels = Tensor::<3, Int>::from_data(TensorData::new(batch.labels, [b, h, w]), &device);
+                    let log_p = net.log_probabilities(rgb, card_template.normalisation)?;
+                    (nll_loss(log_p, labels, stage.normalise_loss), b)
+                }
+            };
             let last_loss = loss.clone().into_scalar::<f32>();
             if !last_loss.is_finite() {
                 return Err(SegmentError::Data(format!(

@@ -5,8 +5,8 @@ use std::sync::atomic::AtomicBool;
 use std::sync::Arc;
 
 use anyhow::{Context, Result};
-use matfusion_segment::data::{load_label_folder, render_synthetic};
-use matfusion_segment::train::{train, TrainConfig};
+use matfusion_segment::data::{load_label_folder, render_synthetic, PatchSet};
+use matfusion_segment::train::{train, TrainConfig, TrainingData};
 use matfusion_segment::ModelCard;
 use matfusion_synth::{TextureLibrary, TextureSearch};
 
@@ -47,16 +47,18 @@ pub fn run(args: &Args) -> Result<()> {
         images.extend(load_label_folder(folder)?);
     }
     let validation = render_synthetic(&config.validation, &library)?;
+    let patches = config.patches.as_ref().map(PatchSet::open).transpose()?;
     let trained_on = args.trained_on.clone().unwrap_or_else(|| {
         let s = config.synthetic.as_ref();
         format!(
-            "initialised from {}; trained on {} images: synthetic material-world frames (presets {:?}, seeds {:?}, {} textures from Debian packages gimp-data/sweethome3d plus procedural ones){}",
+            "initialised from {}; trained on {} images: synthetic material-world frames (presets {:?}, seeds {:?}, {} textures from Debian packages gimp-data/sweethome3d plus procedural ones){}{}",
             config.imagenet_weights.as_ref().map_or("random weights".to_string(), |p| format!("the ImageNet weights {}", p.file_name().unwrap_or_default().to_string_lossy())),
             images.len(),
             s.map(|s| s.presets.clone()).unwrap_or_default(),
             s.map(|s| s.seeds.clone()).unwrap_or_default(),
             library.photographic_count(),
-            if config.folders.is_empty() { String::new() } else { format!(" and folders {:?}", config.folders) }
+            if config.folders.is_empty() { String::new() } else { format!(" and folders {:?}", config.folders) },
+            patches.as_ref().map_or(String::new(), |p| format!("; patch stage: {} patches", p.items.len()))
         )
     });
     let size = config.validation.size;
@@ -85,7 +87,8 @@ pub fn run(args: &Args) -> Result<()> {
     eprintln!("{} training images, {} validation images", images.len(), validation.len());
     let mut bar = None;
     let mut current_stage = usize::MAX;
-    let report = train(&config, card, &images, &validation, &args.out, &stop, |p| {
+    let data = TrainingData { images, validation, patches };
+    let report = train(&config, card, &data, &args.out, &stop, |p| {
         if p.stage != current_stage {
             if let Some(b) = bar.take() {
                 indicatif::ProgressBar::finish(&b);
