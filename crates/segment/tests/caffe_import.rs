@@ -11,16 +11,9 @@ use matfusion_segment::import::caffe::{
 use matfusion_segment::nets::vgg::{conv_names, BLOCKS};
 use matfusion_segment::{Architecture, Network};
 
+/// `n` values uniform in [−scale/2, scale/2).
 fn random(seed: u64, n: usize, scale: f32) -> Vec<f32> {
-    let mut s = seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1;
-    (0..n)
-        .map(|_| {
-            s ^= s << 13;
-            s ^= s >> 7;
-            s ^= s << 17;
-            ((s >> 40) as f32 / (1u64 << 24) as f32 - 0.5) * scale
-        })
-        .collect()
+    matfusion_crf::testing::uniform_f32(seed, n).into_iter().map(|v| (v - 0.5) * scale).collect()
 }
 
 fn layer(name: &str, kind: &str, weight: BlobProto, bias: BlobProto) -> LayerParameter {
