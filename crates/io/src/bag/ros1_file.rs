@@ -178,8 +178,8 @@ impl MessageLog for Ros1Log {
     }
 }
 
-/// A record: header fields, then data, each prefixed by its length.
-fn record(fields: &[(&str, &[u8])], data: &[u8]) -> Vec<u8> {
+/// Header fields, each `name=value` prefixed by its length.
+fn header_block(fields: &[(&str, &[u8])]) -> Vec<u8> {
     let mut header = Vec::new();
     for (name, value) in fields {
         header.extend_from_slice(&((name.len() + 1 + value.len()) as u32).to_le_bytes());
@@ -187,6 +187,12 @@ fn record(fields: &[(&str, &[u8])], data: &[u8]) -> Vec<u8> {
         header.push(b'=');
         header.extend_from_slice(value);
     }
+    header
+}
+
+/// A record: header fields, then data, each prefixed by its length.
+fn record(fields: &[(&str, &[u8])], data: &[u8]) -> Vec<u8> {
+    let header = header_block(fields);
     let mut out = Vec::with_capacity(8 + header.len() + data.len());
     out.extend_from_slice(&(header.len() as u32).to_le_bytes());
     out.extend_from_slice(&header);
@@ -211,18 +217,14 @@ struct ConnectionInfo {
 
 impl ConnectionInfo {
     fn record(&self, id: u32) -> Vec<u8> {
-        let data = record(
-            &[
-                ("topic", self.topic.as_bytes()),
-                ("type", self.type_name.as_bytes()),
-                ("md5sum", self.md5.as_bytes()),
-                ("message_definition", self.definition.as_bytes()),
-            ],
-            &[],
-        );
-        // A connection record's data is a second header block, without the trailing data length.
-        let data = &data[4..data.len() - 4];
-        record(&[("op", &[OP_CONNECTION]), ("conn", &id.to_le_bytes()), ("topic", self.topic.as_bytes())], data)
+        // A connection record's data is a second block of header fields: what the publisher announced.
+        let data = header_block(&[
+            ("topic", self.topic.as_bytes()),
+            ("type", self.type_name.as_bytes()),
+            ("md5sum", self.md5.as_bytes()),
+            ("message_definition", self.definition.as_bytes()),
+        ]);
+        record(&[("op", &[OP_CONNECTION]), ("conn", &id.to_le_bytes()), ("topic", self.topic.as_bytes())], &data)
     }
 }
 
