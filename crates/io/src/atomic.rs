@@ -33,7 +33,8 @@ where
 pub struct PendingFile {
     target: PathBuf,
     tmp: PathBuf,
-    file: Option<BufWriter<File>>,
+    file: BufWriter<File>,
+    committed: bool,
 }
 
 impl PendingFile {
@@ -41,7 +42,7 @@ impl PendingFile {
     pub fn create(target: &Path) -> Result<Self> {
         let tmp = temp_path(target);
         let file = File::create(&tmp).map_err(|e| Error::io(target, e))?;
-        Ok(PendingFile { target: target.to_path_buf(), tmp, file: Some(BufWriter::new(file)) })
+        Ok(PendingFile { target: target.to_path_buf(), tmp, file: BufWriter::new(file), committed: false })
     }
 
     /// The target path (for error messages).
@@ -49,20 +50,16 @@ impl PendingFile {
         &self.target
     }
 
-    /// The open temporary file.
-    pub fn writer(&mut self) -> &mut BufWriter<File> {
-        self.file.as_mut().expect("the file is open until commit")
-    }
-
-    /// Flushes, syncs and renames the file into place.
+    /// Flushes, syncs and renames the file into place (renaming an open file is atomic on the systems we run on;
+    /// the handle closes when `self` drops).
     pub fn commit(mut self) -> Result<()> {
-        let mut writer = self.file.take().expect("the file is open until commit");
         let result = (|| {
-            writer.flush()?;
-            writer.get_ref().sync_all()?;
-            drop(writer);
+            self.file.flush()?;
+            self.file.get_ref().sync_all()?;
             std::fs::rename(&self.tmp, &self.target)
         })();
+        // Committed or failed, the temporary file is dealt with here, not again by Drop.
+        self.committed = true;
         result.map_err(|e| {
             let _ = std::fs::remove_file(&self.tmp);
             Error::io(&self.target, e)
@@ -72,23 +69,23 @@ impl PendingFile {
 
 impl Write for PendingFile {
     fn write(&mut self, buf: &[u8]) -> std::io::Result<usize> {
-        self.writer().write(buf)
+        self.file.write(buf)
     }
 
     fn flush(&mut self) -> std::io::Result<()> {
-        self.writer().flush()
+        self.file.flush()
     }
 }
 
 impl std::io::Seek for PendingFile {
     fn seek(&mut self, pos: std::io::SeekFrom) -> std::io::Result<u64> {
-        self.writer().seek(pos)
+        self.file.seek(pos)
     }
 }
 
 impl Drop for PendingFile {
     fn drop(&mut self) {
-        if self.file.take().is_some() {
+        if !self.committed {
             let _ = std::fs::remove_file(&self.tmp);
         }
     }

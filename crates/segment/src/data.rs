@@ -164,7 +164,9 @@ impl PatchSet {
                         .map_err(|e| SegmentError::Data(format!("{}: {e}", images.display())))?;
                     for class in classes.filter_map(|e| e.ok()).filter(|e| e.path().is_dir()) {
                         let name = class.file_name().to_string_lossy().into_owned();
-                        for file in std::fs::read_dir(class.path()).into_iter().flatten().filter_map(|e| e.ok()) {
+                        let files = std::fs::read_dir(class.path())
+                            .map_err(|e| SegmentError::Data(format!("{}: {e}", class.path().display())))?;
+                        for file in files.filter_map(|e| e.ok()) {
                             all.push(format!("images/{name}/{}", file.file_name().to_string_lossy()));
                         }
                     }

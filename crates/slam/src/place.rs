@@ -46,7 +46,8 @@ impl Vocabulary {
     /// `documents` (each the descriptors of one image); idf weights come from the same documents.
     pub fn train(documents: &[Vec<Descriptor>], config: &PlaceConfig) -> Option<Self> {
         let all: Vec<Descriptor> = documents.iter().flatten().copied().collect();
-        if all.len() < config.words.max(2) {
+        // At least two words (so `nearest` always has one to return), and no more words than descriptors.
+        if config.words < 2 || all.len() < config.words {
             return None;
         }
         // Initial centres: a seeded, evenly strided pick (descriptors arrive spatially spread by ORB's quadtree).

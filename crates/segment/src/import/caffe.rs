@@ -104,7 +104,8 @@ impl BlobProto {
         }
     }
 
-    fn to_host(&self) -> Result<HostTensor, String> {
+    /// The blob as a host tensor, moving its values (a VGG-16 caffemodel is 538 MB of them).
+    fn into_host(self) -> Result<HostTensor, String> {
         let shape: Vec<usize> = match &self.shape {
             Some(s) => s
                 .dim
@@ -117,7 +118,7 @@ impl BlobProto {
                 .collect::<Result<_, _>>()?,
         };
         let values: Vec<f32> =
-            if self.data.is_empty() { self.double_data.iter().map(|&v| v as f32).collect() } else { self.data.clone() };
+            if self.data.is_empty() { self.double_data.iter().map(|&v| v as f32).collect() } else { self.data };
         let expected = shape.iter().product::<usize>();
         if values.len() != expected {
             return Err(format!("shape {shape:?} needs {expected} values, the blob has {}", values.len()));
@@ -134,11 +135,8 @@ pub fn read_caffemodel(path: &Path) -> Result<HashMap<String, Vec<HostTensor>>, 
     let fail = |message: String| CheckpointError { path: path.display().to_string(), message };
     let bytes = std::fs::read(path).map_err(|e| fail(format!("cannot read: {e}")))?;
     let net = NetParameter::decode(bytes.as_slice()).map_err(|e| fail(format!("not a Caffe NetParameter: {e}")))?;
-    let named = net
-        .layer
-        .iter()
-        .map(|l| (l.name.clone(), &l.blobs))
-        .chain(net.layers.iter().map(|l| (l.name.clone(), &l.blobs)));
+    let named =
+        net.layer.into_iter().map(|l| (l.name, l.blobs)).chain(net.layers.into_iter().map(|l| (l.name, l.blobs)));
     let mut layers = HashMap::new();
     for (name, blobs) in named {
         if blobs.is_empty() {
@@ -146,8 +144,8 @@ pub fn read_caffemodel(path: &Path) -> Result<HashMap<String, Vec<HostTensor>>, 
         }
         let name = name.unwrap_or_default();
         let tensors = blobs
-            .iter()
-            .map(BlobProto::to_host)
+            .into_iter()
+            .map(BlobProto::into_host)
             .collect::<Result<Vec<_>, _>>()
             .map_err(|e| fail(format!("layer {name}: {e}")))?;
         layers.insert(name, tensors);
