@@ -7,7 +7,9 @@ use std::process::Command;
 use std::time::Instant;
 
 use matfusion_crf::kernel::{bilateral_features, position_features};
-use matfusion_crf::{infer, DenseCrfConfig, DepthPositions, Kernel, Normalization};
+use matfusion_crf::{
+    infer, ClassMatrix, DenseCrf, DenseCrfConfig, DepthPositions, Kernel, Normalization, PairwiseTerm,
+};
 
 fn noise(seed: u64, n: usize) -> Vec<f32> {
     matfusion_crf::testing::uniform_f32(seed, n)
@@ -109,6 +111,30 @@ fn main() {
             "{tag}_setup_exclude_self_ms: {:.1}",
             median_ms(|| drop(exclude.build(&rgb, w, h, labels, None).unwrap()), reps)
         );
+        // CRF-RNN's layer at inference: no self messages, divide-by-ones, learned (full) class matrices.
+        let learned = DenseCrfConfig {
+            exclude_self: true,
+            normalization: Normalization::DivideByOnes,
+            ..DenseCrfConfig::default()
+        };
+        let matrix = |seed: u64, scale: f64| {
+            let values = noise(seed, labels * labels).iter().map(|&v| scale * v as f64).collect();
+            ClassMatrix::new(labels, values).unwrap()
+        };
+        let learned_build = || {
+            let [smooth, appearance] = learned.kernels(&rgb, w, h, None).unwrap();
+            let terms = vec![
+                PairwiseTerm { kernel: smooth, weight: matrix(4, 3.0) },
+                PairwiseTerm { kernel: appearance, weight: matrix(5, 10.0) },
+            ];
+            DenseCrf::new(labels, terms, matrix(6, 1.0)).unwrap()
+        };
+        let learned_setup = median_ms(|| drop(learned_build()), reps);
+        let learned_crf = learned_build();
+        let interleaved = matfusion_crf::planar_to_interleaved(&unary, labels);
+        let learned_it5 = median_ms(|| drop(learned_crf.forward(&interleaved, 5).unwrap()), reps);
+        println!("{tag}_crf_rnn_setup_ms: {learned_setup:.1}");
+        println!("{tag}_crf_rnn_it5_ms: {learned_it5:.1}");
         // Components.
         let features = bilateral_features(&rgb, w, h, 80.0, 13.0);
         let bilateral = Kernel::new(&features, 5, Normalization::Symmetric, false).unwrap();

@@ -89,6 +89,24 @@ impl Kernel {
         out: &mut [T],
         workspace: &mut KernelWorkspace<T>,
     ) {
+        self.lattice.filter_into(q, channels, transpose, &self.scaling(transpose), out, &mut workspace.lattice);
+    }
+
+    /// The splat and blur of the forward messages of `q` (n × `channels`), kept in `workspace` for
+    /// [`Kernel::message`]: messages pixel by pixel, for consumers that use each at once.
+    pub fn prepare<T: Real>(&self, q: &[T], channels: usize, workspace: &mut KernelWorkspace<T>) {
+        self.lattice.splat_blur(q, channels, false, self.scaling(false).input, &mut workspace.lattice);
+    }
+
+    /// Pixel i's forward message `(K̃ q)_i` into `out`, after [`Kernel::prepare`] with the same `q`.
+    #[inline]
+    pub fn message<T: Real>(&self, workspace: &KernelWorkspace<T>, q: &[T], i: usize, out: &mut [T]) {
+        let filtered = workspace.lattice.filtered(out.len());
+        self.lattice.slice_point(&filtered, i, out, q, &self.scaling(false));
+    }
+
+    /// The per-pixel factors of the normalisation around the raw filter (`transpose`: for `K̃ᵀ`).
+    fn scaling(&self, transpose: bool) -> Scaling<'_> {
         let scaled_in = match self.normalization {
             Normalization::Symmetric => true,
             Normalization::DivideByOnes => transpose,
@@ -100,12 +118,11 @@ impl Kernel {
             Normalization::None => false,
         };
         // diag(K_ii) is symmetric: the same subtraction serves the transpose.
-        let scaling = Scaling {
+        Scaling {
             input: scaled_in.then_some(&self.norm[..]),
             output: scaled_out.then_some(&self.norm[..]),
             subtract_self: self.exclude_self.then_some(&self.self_weight[..]),
-        };
-        self.lattice.filter_into(q, channels, transpose, &scaling, out, &mut workspace.lattice);
+        }
     }
 }
 

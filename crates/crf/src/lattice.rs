@@ -317,8 +317,30 @@ impl Lattice {
         out: &mut [T],
         workspace: &mut Workspace<T>,
     ) {
-        assert_eq!(input.len(), self.n * channels, "input must hold n × channels values"); // caller invariant
         assert_eq!(out.len(), self.n * channels, "output must hold n × channels values"); // caller invariant
+        self.splat_blur(input, channels, reverse, scaling.input, workspace);
+        let filtered = workspace.filtered(channels);
+        out.par_chunks_mut(channels).with_min_len(512).enumerate().for_each(|(i, o)| {
+            self.slice_point(&filtered, i, o, input, scaling);
+        });
+    }
+
+    /// The first two phases of the filter: splats `s_in ⊙ input` (n points × `channels` values) onto the lattice
+    /// and blurs it; the result stays in `workspace` for [`Lattice::slice_point`]. Split from the slice so that
+    /// mean-field inference can consume each pixel's message while it is computed, instead of writing whole message
+    /// images and reading them back (that traffic was most of an iteration's time).
+    ///
+    /// # Panics
+    /// When `input` does not hold n × `channels` values (a programming error; [`crate::DenseCrf`] checks sizes).
+    pub fn splat_blur<T: Real>(
+        &self,
+        input: &[T],
+        channels: usize,
+        reverse: bool,
+        input_scale: Option<&[f32]>,
+        workspace: &mut Workspace<T>,
+    ) {
+        assert_eq!(input.len(), self.n * channels, "input must hold n × channels values"); // caller invariant
         let (d, m, c, n) = (self.d, self.m, channels, self.n);
         // Splat in pixel order (sequential reads of the large input), each thread into its own lattice buffer,
         // then add the buffers up: no atomics, and the writes stay inside the small lattice.
@@ -330,7 +352,7 @@ impl Lattice {
             buffer.resize(m * c, T::ZERO);
             for i in t * chunk..((t + 1) * chunk).min(n) {
                 let x = &input[i * c..i * c + c];
-                let s = scaling.input.map_or(1.0, |f| f[i]);
+                let s = input_scale.map_or(1.0, |f| f[i]);
                 for r in 0..=d {
                     let e = i * (d + 1) + r;
                     let p = self.vertex[e] as usize;
@@ -370,26 +392,45 @@ impl Lattice {
             );
             std::mem::swap(&mut values, &mut next);
         }
-        let alpha = T::from_f64(1.0 / (1.0 + 2f64.powi(-(d as i32))));
-        out.par_chunks_mut(c).with_min_len(512).enumerate().for_each(|(i, o)| {
-            o.fill(T::ZERO);
-            for r in 0..=d {
-                let e = i * (d + 1) + r;
-                let p = self.vertex[e] as usize;
-                axpy(o, T::from_f32(self.weight[e]) * alpha, &values[p * c..p * c + c]);
-            }
-            let s_in = scaling.input.map_or(1.0, |f| f[i]);
-            if let Some(w) = scaling.subtract_self {
-                axpy(o, -T::from_f32(w[i] * s_in), &input[i * c..i * c + c]);
-            }
-            if let Some(s_out) = scaling.output {
-                let s = T::from_f32(s_out[i]);
-                o.iter_mut().for_each(|v| *v = *v * s);
-            }
-        });
         workspace.a = values;
         workspace.b = next;
     }
+
+    /// The last phase for point `i`: `out = s_out_i (α Σ_r b_r V(v_r) − w_self_i s_in_i x_i)`, from the blurred
+    /// lattice values of [`Lattice::splat_blur`] (`input` and `scaling` as given to it).
+    #[inline]
+    pub fn slice_point<T: Real>(
+        &self,
+        filtered: &Filtered<'_, T>,
+        i: usize,
+        out: &mut [T],
+        input: &[T],
+        scaling: &Scaling,
+    ) {
+        let (d, c) = (self.d, filtered.channels);
+        let alpha = T::from_f64(1.0 / (1.0 + 2f64.powi(-(d as i32))));
+        out.fill(T::ZERO);
+        for r in 0..=d {
+            let e = i * (d + 1) + r;
+            let p = self.vertex[e] as usize;
+            axpy(out, T::from_f32(self.weight[e]) * alpha, &filtered.values[p * c..p * c + c]);
+        }
+        if let Some(w) = scaling.subtract_self {
+            let s_in = scaling.input.map_or(1.0, |f| f[i]);
+            axpy(out, -T::from_f32(w[i] * s_in), &input[i * c..i * c + c]);
+        }
+        if let Some(s_out) = scaling.output {
+            let s = T::from_f32(s_out[i]);
+            out.iter_mut().for_each(|v| *v = *v * s);
+        }
+    }
+}
+
+/// The blurred lattice values left by [`Lattice::splat_blur`] (borrowed from its workspace).
+#[derive(Debug, Clone, Copy)]
+pub struct Filtered<'a, T> {
+    values: &'a [T],
+    channels: usize,
 }
 
 /// Optional per-point factors applied around the filter (see [`Lattice::filter_into`]).
@@ -409,6 +450,13 @@ pub struct Workspace<T> {
     a: Vec<T>,
     b: Vec<T>,
     partial: Vec<Vec<T>>,
+}
+
+impl<T> Workspace<T> {
+    /// The values of the last [`Lattice::splat_blur`] with `channels` values per point.
+    pub fn filtered(&self, channels: usize) -> Filtered<'_, T> {
+        Filtered { values: &self.a, channels }
+    }
 }
 
 /// `out += w · x`.

@@ -75,6 +75,21 @@ impl ClassMatrix {
         &self.values
     }
 
+    /// The product `self · other`, both L×L.
+    fn times(&self, other: &ClassMatrix) -> Vec<f64> {
+        let l = self.classes;
+        let mut out = vec![0.0; l * l];
+        for i in 0..l {
+            for k in 0..l {
+                let a = self.values[i * l + k];
+                for (o, &b) in out[i * l..(i + 1) * l].iter_mut().zip(&other.values[k * l..(k + 1) * l]) {
+                    *o += a * b;
+                }
+            }
+        }
+        out
+    }
+
     /// `out = A x` (or `Aᵀ x`) for one pixel.
     fn apply<T: Real>(&self, x: &[T], out: &mut [T], transpose: bool) {
         let l = self.classes;
@@ -104,6 +119,43 @@ impl ClassMatrix {
             }
         }
     }
+}
+
+/// `out -= Σ_j x_j · column_j` for an L×L matrix stored column after column (`columns[j * L..]`): a matrix–vector
+/// product as L contiguous axpys, which vectorise over the classes (the row-by-row dot products did not).
+#[inline]
+fn subtract_matvec<T: Real>(columns: &[T], x: &[T], out: &mut [T]) {
+    match out.len() {
+        23 => subtract_matvec_fixed::<T, 23>(columns, x, out),
+        _ => subtract_matvec_any(columns, x, out),
+    }
+}
+
+#[inline(always)]
+fn subtract_matvec_fixed<T: Real, const L: usize>(columns: &[T], x: &[T], out: &mut [T]) {
+    let mut acc: [T; L] = out.try_into().unwrap();
+    for (column, &xj) in columns.chunks_exact(L).zip(x) {
+        let column: &[T; L] = column.try_into().unwrap();
+        for k in 0..L {
+            acc[k] += -(xj * column[k]);
+        }
+    }
+    out.copy_from_slice(&acc);
+}
+
+#[inline]
+fn subtract_matvec_any<T: Real>(columns: &[T], x: &[T], out: &mut [T]) {
+    let l = out.len();
+    for (column, &xj) in columns.chunks_exact(l).zip(x) {
+        for (o, &a) in out.iter_mut().zip(column) {
+            *o += -(xj * a);
+        }
+    }
+}
+
+/// Row-major `values` (L×L) stored column after column, in the element type.
+fn column_major<T: Real>(values: &[f64], l: usize) -> Vec<T> {
+    (0..l * l).map(|k| T::from_f64(values[(k % l) * l + k / l])).collect()
 }
 
 /// One pairwise term: a kernel and its class weighting `W_k`.
@@ -264,8 +316,12 @@ impl DenseCrf {
     /// compatibility, unary and softmax.
     fn step<T: Real>(&self, unary: &[T], q: &[T], next: &mut [T], state: &mut IterationState<T>) {
         let l = self.classes;
-        self.messages_into(q, &mut state.messages, &mut state.workspace);
-        let messages = &state.messages;
+        // Splat and blur each kernel; the slices happen below, pixel by pixel, where the messages are consumed.
+        state.workspaces.resize_with(self.terms.len(), KernelWorkspace::default);
+        for (term, workspace) in self.terms.iter().zip(state.workspaces.iter_mut()) {
+            term.kernel.prepare(q, l, workspace);
+        }
+        let workspaces = &state.workspaces;
         // Potts model with scalar kernel weights (pydensecrf's, and every CRF before training): O(L) per pixel.
         let scalar_weights: Option<Vec<T>> = self
             .terms
@@ -279,16 +335,24 @@ impl DenseCrf {
             Structure::Potts(a) => Some(T::from_f64(a)),
             _ => None,
         };
+        // Otherwise (learned matrices, CRF-RNN): C = μ Σ_k W_k M_k = Σ_k (μ W_k) M_k, one L×L product per term and
+        // pixel instead of two, with the products formed once per step.
+        let combined: Vec<Vec<T>> = match (&scalar_weights, potts) {
+            (Some(_), Some(_)) => Vec::new(),
+            _ => self.terms.iter().map(|t| column_major(&self.compatibility.times(&t.weight), l)).collect(),
+        };
         next.par_chunks_mut(l).with_min_len(512).enumerate().for_each_init(
             || vec![T::ZERO; 2 * l],
             |scratch, (i, z_i)| {
-                let (p, tmp) = scratch.split_at_mut(l);
+                let (p, m) = scratch.split_at_mut(l);
                 let u_i = &unary[i * l..(i + 1) * l];
+                let terms = self.terms.iter().zip(workspaces);
                 match (&scalar_weights, potts) {
                     (Some(w), Some(a)) => {
                         p.fill(T::ZERO);
-                        for (m, &w_k) in messages.iter().zip(w) {
-                            for (pv, &mv) in p.iter_mut().zip(&m[i * l..(i + 1) * l]) {
+                        for ((term, workspace), &w_k) in terms.zip(w) {
+                            term.kernel.message(workspace, q, i, m);
+                            for (pv, &mv) in p.iter_mut().zip(m.iter()) {
                                 *pv += w_k * mv;
                             }
                         }
@@ -298,10 +362,12 @@ impl DenseCrf {
                         }
                     }
                     _ => {
-                        self.weighted_messages(messages, i, p, tmp);
-                        self.compatibility.apply(p, z_i, false);
                         for (zv, &u) in z_i.iter_mut().zip(u_i) {
-                            *zv = -u - *zv;
+                            *zv = -u;
+                        }
+                        for ((term, workspace), columns) in terms.zip(&combined) {
+                            term.kernel.message(workspace, q, i, m);
+                            subtract_matvec(columns, m, z_i);
                         }
                     }
                 }
@@ -402,13 +468,13 @@ fn add_into(a: &mut [f64], b: &[f64]) {
 
 /// Buffers reused across mean-field steps.
 struct IterationState<T> {
-    messages: Vec<Vec<T>>,
-    workspace: KernelWorkspace<T>,
+    /// One per term: both kernels' blurred lattices are needed at once.
+    workspaces: Vec<KernelWorkspace<T>>,
 }
 
 impl<T: Real> IterationState<T> {
     fn new(terms: usize) -> Self {
-        IterationState { messages: vec![Vec::new(); terms], workspace: KernelWorkspace::default() }
+        IterationState { workspaces: (0..terms).map(|_| KernelWorkspace::default()).collect() }
     }
 }
 
