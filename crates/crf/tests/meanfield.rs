@@ -151,3 +151,70 @@ fn bad_input_is_refused_with_a_reason() {
     let bad = DenseCrfConfig { srgb: 0.0, ..DenseCrfConfig::default() };
     assert!(bad.build(&rgb, w, h, 2, None).is_err());
 }
+
+/// One mean-field step written out from its definition, with whole message images: `Q¹ = softmax(−U − μ Σ_k W_k
+/// K̃_k Q⁰)`, in f64 with plain loops.
+fn explicit_step(crf: &DenseCrf, unary: &[f64]) -> Vec<f64> {
+    let l = crf.classes();
+    let n = unary.len() / l;
+    let softmax = |z: &mut [f64]| {
+        let max = z.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
+        z.iter_mut().for_each(|v| *v = (*v - max).exp());
+        let sum: f64 = z.iter().sum();
+        z.iter_mut().for_each(|v| *v /= sum);
+    };
+    let mut q0 = unary.iter().map(|u| -u).collect::<Vec<_>>();
+    q0.chunks_mut(l).for_each(softmax);
+    let messages: Vec<Vec<f64>> = crf.terms().iter().map(|t| t.kernel.apply(&q0, l, false)).collect();
+    let mu = crf.compatibility().values();
+    let mut q1 = vec![0.0; n * l];
+    for i in 0..n {
+        let mut p = vec![0.0; l];
+        for (term, m) in crf.terms().iter().zip(&messages) {
+            let w = term.weight.values();
+            for a in 0..l {
+                p[a] += (0..l).map(|b| w[a * l + b] * m[i * l + b]).sum::<f64>();
+            }
+        }
+        let z = &mut q1[i * l..(i + 1) * l];
+        for a in 0..l {
+            z[a] = -unary[i * l + a] - (0..l).map(|b| mu[a * l + b] * p[b]).sum::<f64>();
+        }
+        softmax(z);
+    }
+    q1
+}
+
+#[test]
+fn a_step_with_learned_matrices_equals_its_definition() {
+    // 23 classes (the MINC count, which has its own unrolled code path) and 5 (the general one), Potts and full.
+    for l in [23usize, 5] {
+        let (rgb, _, w, h) = two_regions();
+        let r = noise(21, 3 * l * l);
+        let full = |k: usize, scale: f64| {
+            ClassMatrix::new(l, (0..l * l).map(|i| scale * (r[k * l * l + i] - 0.3)).collect()).unwrap()
+        };
+        let unary: Vec<f64> = noise(22, w * h * l).iter().map(|v| 3.0 * v).collect();
+        let config =
+            DenseCrfConfig { exclude_self: true, normalization: Normalization::DivideByOnes, ..Default::default() };
+        for learned in [true, false] {
+            let [smooth, appearance] = config.kernels(&rgb, w, h, None).unwrap();
+            let (w1, w2, mu) = if learned {
+                (full(0, 2.0), full(1, 3.0), full(2, 1.5))
+            } else {
+                (
+                    ClassMatrix::scaled_identity(l, 3.0),
+                    ClassMatrix::scaled_identity(l, 10.0),
+                    ClassMatrix::potts(l, 1.0),
+                )
+            };
+            let terms =
+                vec![PairwiseTerm { kernel: smooth, weight: w1 }, PairwiseTerm { kernel: appearance, weight: w2 }];
+            let crf = DenseCrf::new(l, terms, mu).unwrap();
+            let ours = crf.forward(&unary, 1).unwrap();
+            let expected = explicit_step(&crf, &unary);
+            let worst = ours.last().iter().zip(&expected).map(|(a, b)| (a - b).abs()).fold(0.0, f64::max);
+            assert!(worst < 1e-12, "L = {l}, learned = {learned}: max |ΔQ| {worst:e}");
+        }
+    }
+}
