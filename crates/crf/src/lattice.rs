@@ -110,38 +110,49 @@ impl Lattice {
     fn build<const W: usize>(features: &[f32], d: usize) -> Result<Self, CrfError> {
         let n = features.len() / d;
         let v = d + 1;
-        // Enclosing simplex of every point, in parallel, straight into flat arrays.
-        let mut keys = vec![Key::<W>([0; W]); n * v];
+        let scales = elevation_scales(d);
+        let mut vertex = vec![0u32; n * v];
         let mut weight = vec![0f32; n * v];
         let mut step_axis = vec![0u8; n * v];
-        keys.par_chunks_mut(v)
-            .zip(weight.par_chunks_mut(v))
-            .zip(step_axis.par_chunks_mut(v))
-            .zip(features.par_chunks(d))
-            .with_min_len(1024)
-            .try_for_each(|(((k, w), a), f)| {
-                let (coords, bary, steps) = simplex(f, d)?;
-                for r in 0..v {
-                    k[r] = Key::from_coords(&coords[r][..d]);
-                    w[r] = bary[r];
-                    a[r] = steps[r];
-                }
-                Ok::<(), CrfError>(())
-            })?;
-        // Number the distinct lattice points in order of first appearance (deterministic, thread-independent).
-        let mut index = KeyMap::<W>::with_capacity_and_hasher(n, Default::default());
-        let mut point_keys: Vec<Key<W>> = Vec::with_capacity(n);
-        let vertex: Vec<u32> = keys
+        // The points in contiguous pieces, in parallel: each piece finds its points' simplices and numbers the
+        // lattice points it meets in order of first appearance. Numbering the pieces' points in piece order then
+        // gives every lattice point the number of its first appearance in the whole set: the same numbering as one
+        // sequential pass, whatever the piece count (deterministic), with one global insertion per point and piece
+        // instead of one per vertex.
+        let pieces = (4 * rayon::current_num_threads()).clamp(1, n.div_ceil(4096));
+        let piece = n.div_ceil(pieces);
+        let local_keys: Vec<Vec<Key<W>>> = vertex
+            .par_chunks_mut(piece * v)
+            .zip(weight.par_chunks_mut(piece * v))
+            .zip(step_axis.par_chunks_mut(piece * v))
+            .zip(features.par_chunks(piece * d))
+            .map(|(((vx, w), a), f)| match d {
+                2 => number_piece::<2, W>(f, d, &scales, vx, w, a),
+                3 => number_piece::<3, W>(f, d, &scales, vx, w, a),
+                5 => number_piece::<5, W>(f, d, &scales, vx, w, a),
+                6 => number_piece::<6, W>(f, d, &scales, vx, w, a),
+                _ => number_piece::<0, W>(f, d, &scales, vx, w, a),
+            })
+            .collect::<Result<_, _>>()?;
+        let mut index = KeyMap::<W>::with_capacity_and_hasher(local_keys[0].len() * 2, Default::default());
+        let mut point_keys: Vec<Key<W>> = Vec::with_capacity(local_keys[0].len() * 2);
+        let renumber: Vec<Vec<u32>> = local_keys
             .iter()
-            .map(|key| {
-                let next = point_keys.len() as u32;
-                *index.entry(*key).or_insert_with(|| {
-                    point_keys.push(*key);
-                    next
-                })
+            .map(|keys| {
+                keys.iter()
+                    .map(|key| {
+                        let next = point_keys.len() as u32;
+                        *index.entry(*key).or_insert_with(|| {
+                            point_keys.push(*key);
+                            next
+                        })
+                    })
+                    .collect()
             })
             .collect();
-        drop(keys);
+        vertex.par_chunks_mut(piece * v).zip(renumber.par_iter()).for_each(|(vx, global)| {
+            vx.iter_mut().for_each(|p| *p = global[*p as usize]);
+        });
         let m = point_keys.len();
         // Neighbours along axis j: the key moved by +d on j and −1 elsewhere (n1), and the opposite (n2).
         let mut neighbours = vec![[NONE; 2]; v * m];
@@ -467,21 +478,70 @@ fn axpy<T: Real>(out: &mut [T], w: T, x: &[T]) {
     }
 }
 
-/// The d + 1 lattice points of the simplex enclosing feature `f`, and their barycentric weights.
-#[allow(clippy::needless_range_loop)] // the index arithmetic follows the paper's notation
-/// Also returns, for k = 0..=d, the axis along which vertex k + 1 is one `n2` blur step from vertex k.
-#[allow(clippy::type_complexity)]
-fn simplex(
-    f: &[f32],
+/// The simplices of a piece of points (`features`, d per point) into `vertex` (numbers local to the piece, in order
+/// of first appearance), `weight` and `axes`; returns the piece's distinct lattice points in that order. A point's
+/// vertex usually equals the previous point's vertex of the same remainder (image neighbours share simplices), which
+/// is checked before the hash map.
+fn number_piece<const D: usize, const W: usize>(
+    features: &[f32],
     d: usize,
-) -> Result<([[i16; MAX_DIM]; MAX_DIM + 1], [f32; MAX_DIM + 1], [u8; MAX_DIM + 1]), CrfError> {
-    // Elevate onto the hyperplane of zero coordinate sum (Adams et al. p. 5), with the scaling that makes the
-    // lattice's blur a unit-variance Gaussian.
+    scales: &[f32; MAX_DIM + 1],
+    vertex: &mut [u32],
+    weight: &mut [f32],
+    axes: &mut [u8],
+) -> Result<Vec<Key<W>>, CrfError> {
+    let v = d + 1;
+    let mut index = KeyMap::<W>::default();
+    let mut keys = Vec::new();
+    let mut corners = [Key::<W>([0; W]); MAX_DIM + 1];
+    let mut previous = [(Key::<W>([0; W]), NONE); MAX_DIM + 1];
+    for (i, f) in features.chunks_exact(d).enumerate() {
+        let e = i * v;
+        simplex::<D, W>(f, d, scales, &mut corners[..v], &mut weight[e..e + v], &mut axes[e..e + v])?;
+        for (r, (&key, last)) in corners[..v].iter().zip(previous.iter_mut()).enumerate() {
+            if last.1 == NONE || last.0 != key {
+                let next = keys.len() as u32;
+                let number = *index.entry(key).or_insert_with(|| {
+                    keys.push(key);
+                    next
+                });
+                *last = (key, number);
+            }
+            vertex[e + r] = last.1;
+        }
+    }
+    Ok(keys)
+}
+
+/// The factors that elevate a feature onto the hyperplane of zero coordinate sum (Adams et al. p. 5), scaled so
+/// that the lattice's blur is a unit-variance Gaussian: `scale[j]` for j = 1..=d.
+fn elevation_scales(d: usize) -> [f32; MAX_DIM + 1] {
+    let mut scales = [0f32; MAX_DIM + 1];
+    for (j, s) in scales.iter_mut().enumerate().take(d + 1).skip(1) {
+        *s = (d as f32 + 1.0) * (2.0f32 / 3.0).sqrt() / ((j as f32) * (j as f32 + 1.0)).sqrt();
+    }
+    scales
+}
+
+/// The d + 1 lattice points of the simplex enclosing feature `f` into `keys`, their barycentric weights into
+/// `weights`, and for k = 0..=d into `steps` the axis along which vertex k + 1 is one `n2` blur step from vertex k.
+/// `D` is the dimension when fixed at compile time, 0 when only `dim` knows it.
+#[allow(clippy::needless_range_loop)] // the index arithmetic follows the paper's notation
+#[inline(always)]
+fn simplex<const D: usize, const W: usize>(
+    f: &[f32],
+    dim: usize,
+    scales: &[f32; MAX_DIM + 1],
+    keys: &mut [Key<W>],
+    weights: &mut [f32],
+    steps: &mut [u8],
+) -> Result<(), CrfError> {
+    let d = if D == 0 { dim } else { D };
+    // Elevate onto the hyperplane of zero coordinate sum.
     let mut elevated = [0f32; MAX_DIM + 1];
     let mut sum = 0f32;
     for j in (1..=d).rev() {
-        let scale = (d as f32 + 1.0) * (2.0f32 / 3.0).sqrt() / ((j as f32) * (j as f32 + 1.0)).sqrt();
-        let cf = f[j - 1] * scale;
+        let cf = f[j - 1] * scales[j];
         elevated[j] = sum - j as f32 * cf;
         sum += cf;
     }
@@ -529,27 +589,66 @@ fn simplex(
         bary[d - r + 1] -= v;
     }
     bary[0] += 1.0 + bary[d + 1];
-    let mut keys = [[0i16; MAX_DIM]; MAX_DIM + 1];
-    let mut weights = [0f32; MAX_DIM + 1];
+    if rem0[..=d].iter().any(|c| c.abs() > (i16::MAX - MAX_DIM as i16 - 1) as f32) {
+        return Err(CrfError::Invalid(format!(
+            "feature values too large for the lattice ({}); divide positions by their sigma",
+            rem0[..=d].iter().fold(0f32, |m, c| m.max(c.abs()))
+        )));
+    }
     for remainder in 0..=d {
+        let mut words = [0u64; W];
         for i in 0..d {
             // The canonical simplex's vertex `remainder`, permuted by rank.
             let r = rank[i] as usize;
             let offset = if r <= d - remainder { remainder as f32 } else { remainder as f32 - (d as f32 + 1.0) };
-            let coordinate = rem0[i] + offset;
-            if coordinate.abs() > i16::MAX as f32 {
-                return Err(CrfError::Invalid(format!(
-                    "feature values too large for the lattice ({coordinate}); divide positions by their sigma"
-                )));
-            }
-            keys[remainder][i] = coordinate as i16;
+            let coordinate = (rem0[i] + offset) as i16;
+            words[i / 4] |= (coordinate as u16 as u64) << (16 * (i % 4));
         }
+        keys[remainder] = Key(words);
         weights[remainder] = bary[remainder];
     }
     // Vertex k + 1 − vertex k is +1 on every coordinate but −d on the one of rank d − k: an n2 step along it.
-    let mut steps = [0u8; MAX_DIM + 1];
     for (i, &r) in rank.iter().enumerate().take(d + 1) {
         steps[d - r as usize] = i as u8;
     }
-    Ok((keys, weights, steps))
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Image-like 5-D features on a 200-pixel-wide grid: smooth (neighbours share simplices) plus noise.
+    fn features(n: usize) -> Vec<f32> {
+        let noise = crate::testing::uniform_f32(7, n);
+        (0..n)
+            .flat_map(|i| {
+                let (x, y) = ((i % 200) as f32, (i / 200) as f32);
+                [x / 9.0, y / 9.0, 3.0 * (x / 30.0).sin(), 3.0 * (y / 20.0).cos(), 2.0 * noise[i]]
+            })
+            .collect()
+    }
+
+    #[test]
+    fn lattice_points_are_numbered_by_first_appearance_whatever_the_thread_count() {
+        let (n, d) = (40_000, 5);
+        let f = features(n);
+        let build = |threads: usize| {
+            let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
+            pool.install(|| Lattice::new(&f, d).unwrap())
+        };
+        let one = build(1);
+        // In pixel order, each vertex is a point seen before or the next new number.
+        let mut seen = 0u32;
+        for &p in &one.vertex {
+            assert!(p <= seen, "vertex {p} skips numbers (next new one is {seen})");
+            seen = seen.max(p + 1);
+        }
+        assert_eq!(seen as usize, one.m);
+        for threads in [2, 3] {
+            let other = build(threads);
+            assert_eq!(other.vertex, one.vertex, "{threads} threads");
+            assert_eq!(other.neighbours, one.neighbours, "{threads} threads");
+        }
+    }
 }
