@@ -227,12 +227,11 @@ impl Lattice {
         // Path weights of one simplex: for each vertex its self weight, for each pair r < s the weight both ways.
         // They depend on the simplex only (its vertices fix its edge axes), and neighbouring pixels mostly share
         // simplices, so they are computed once per distinct simplex.
-        let block = |i: usize| -> Vec<f64> {
+        let block = |i: usize, out: &mut Vec<f64>| {
             let vertices = &self.vertex[i * (d + 1)..(i + 1) * (d + 1)];
             let axes = &self.step_axis[i * (d + 1)..(i + 1) * (d + 1)];
             let mut moves = [0i8; MAX_DIM + 1];
             let moves = &mut moves[..=d];
-            let mut out = Vec::with_capacity((d + 1) * (d + 2) / 2);
             for r in 0..=d {
                 // r to itself: stay, or a full cycle either way.
                 moves.fill(1);
@@ -268,40 +267,48 @@ impl Lattice {
                     out.push(both);
                 }
             }
-            out
         };
-        let mut simplices: HashMap<&[u32], u32, BuildHasherDefault<KeyHasher>> = HashMap::default();
-        let mut first: Vec<usize> = Vec::new();
-        let which: Vec<u32> = self
-            .vertex
-            .chunks(d + 1)
-            .enumerate()
-            .map(|(i, v)| {
-                *simplices.entry(v).or_insert_with(|| {
-                    first.push(i);
-                    (first.len() - 1) as u32
-                })
-            })
-            .collect();
-        let blocks: Vec<Vec<f64>> = first.par_iter().map(|&i| block(i)).collect();
-        (0..self.n)
-            .into_par_iter()
-            .with_min_len(1024)
-            .map(|i| {
+        // Pixels in contiguous pieces in parallel; within a piece each distinct simplex's block is computed once
+        // (image neighbours mostly share simplices: the previous pixel's is checked before the map).
+        let size = (d + 1) * (d + 2) / 2;
+        let pieces = (4 * rayon::current_num_threads()).clamp(1, self.n.div_ceil(4096));
+        let piece = self.n.div_ceil(pieces);
+        let mut self_weights = vec![0f32; self.n];
+        self_weights.par_chunks_mut(piece).enumerate().for_each(|(k, piece_out)| {
+            let mut seen: HashMap<&[u32], usize, BuildHasherDefault<KeyHasher>> = HashMap::default();
+            let mut blocks: Vec<f64> = Vec::new();
+            let mut last: Option<(&[u32], usize)> = None;
+            for (j, out) in piece_out.iter_mut().enumerate() {
+                let i = k * piece + j;
+                let vertices = &self.vertex[i * (d + 1)..(i + 1) * (d + 1)];
+                let at = match last {
+                    Some((previous, at)) if previous == vertices => at,
+                    _ => {
+                        let at = *seen.entry(vertices).or_insert_with(|| {
+                            let at = blocks.len();
+                            block(i, &mut blocks);
+                            at
+                        });
+                        last = Some((vertices, at));
+                        at
+                    }
+                };
+                let paths = &blocks[at..at + size];
                 let b = &self.weight[i * (d + 1)..(i + 1) * (d + 1)];
-                let mut weights = blocks[which[i] as usize].iter();
-                let mut sum = 0.0f64;
+                let (mut sum, mut next) = (0.0f64, 0);
                 for r in 0..=d {
-                    let (br, mut rest) = (b[r] as f64, weights.next().copied().unwrap_or(0.0));
-                    sum += br * br * rest;
+                    let br = b[r] as f64;
+                    sum += br * br * paths[next];
+                    next += 1;
                     for &bs in &b[r + 1..] {
-                        rest = weights.next().copied().unwrap_or(0.0);
-                        sum += br * bs as f64 * rest;
+                        sum += br * bs as f64 * paths[next];
+                        next += 1;
                     }
                 }
-                (alpha * sum) as f32
-            })
-            .collect()
+                *out = (alpha * sum) as f32;
+            }
+        });
+        self_weights
     }
 
     /// Filters `input` (n points × `channels` values, interleaved) with the Gaussian of unit standard deviation in
