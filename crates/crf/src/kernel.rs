@@ -98,11 +98,12 @@ impl Kernel {
         self.lattice.splat_blur(q, channels, false, self.scaling(false).input, &mut workspace.lattice);
     }
 
-    /// Pixel i's forward message `(K̃ q)_i` into `out`, after [`Kernel::prepare`] with the same `q`.
+    /// Pixel i's forward message `(K̃ q)_i` into `out`, after [`Kernel::prepare`] with the same `q` (`C`: the
+    /// class count when fixed at compile time, else 0; see [`Lattice::slice_point`]).
     #[inline]
-    pub fn message<T: Real>(&self, workspace: &KernelWorkspace<T>, q: &[T], i: usize, out: &mut [T]) {
+    pub fn message<T: Real, const C: usize>(&self, workspace: &KernelWorkspace<T>, q: &[T], i: usize, out: &mut [T]) {
         let filtered = workspace.lattice.filtered(out.len());
-        self.lattice.slice_point(&filtered, i, out, q, &self.scaling(false));
+        self.lattice.slice_point::<T, C>(&filtered, i, out, q, &self.scaling(false));
     }
 
     /// The per-pixel factors of the normalisation around the raw filter (`transpose`: for `K̃ᵀ`).

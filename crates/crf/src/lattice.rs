@@ -338,9 +338,12 @@ impl Lattice {
         assert_eq!(out.len(), self.n * channels, "output must hold n × channels values"); // caller invariant
         self.splat_blur(input, channels, reverse, scaling.input, workspace);
         let filtered = workspace.filtered(channels);
-        out.par_chunks_mut(channels).with_min_len(512).enumerate().for_each(|(i, o)| {
-            self.slice_point(&filtered, i, o, input, scaling);
-        });
+        let slices = out.par_chunks_mut(channels).with_min_len(512).enumerate();
+        match channels {
+            1 => slices.for_each(|(i, o)| self.slice_point::<T, 1>(&filtered, i, o, input, scaling)),
+            23 => slices.for_each(|(i, o)| self.slice_point::<T, 23>(&filtered, i, o, input, scaling)),
+            _ => slices.for_each(|(i, o)| self.slice_point::<T, 0>(&filtered, i, o, input, scaling)),
+        }
     }
 
     /// The first two phases of the filter: splats `s_in ⊙ input` (n points × `channels` values) onto the lattice
@@ -359,7 +362,24 @@ impl Lattice {
         workspace: &mut Workspace<T>,
     ) {
         assert_eq!(input.len(), self.n * channels, "input must hold n × channels values"); // caller invariant
-        let (d, m, c, n) = (self.d, self.m, channels, self.n);
+        match channels {
+            1 => self.splat_blur_fixed::<T, 1>(input, channels, reverse, input_scale, workspace),
+            23 => self.splat_blur_fixed::<T, 23>(input, channels, reverse, input_scale, workspace),
+            _ => self.splat_blur_fixed::<T, 0>(input, channels, reverse, input_scale, workspace),
+        }
+    }
+
+    /// [`Lattice::splat_blur`] for `C` values per point (0: `channels`, at run time).
+    fn splat_blur_fixed<T: Real, const C: usize>(
+        &self,
+        input: &[T],
+        channels: usize,
+        reverse: bool,
+        input_scale: Option<&[f32]>,
+        workspace: &mut Workspace<T>,
+    ) {
+        let (d, m, n) = (self.d, self.m, self.n);
+        let c = if C == 0 { channels } else { C };
         // Splat in pixel order (sequential reads of the large input), each thread into its own lattice buffer,
         // then add the buffers up: no atomics, and the writes stay inside the small lattice.
         let parts = rayon::current_num_threads().max(1);
@@ -374,7 +394,7 @@ impl Lattice {
                 for r in 0..=d {
                     let e = i * (d + 1) + r;
                     let p = self.vertex[e] as usize;
-                    axpy(&mut buffer[p * c..p * c + c], T::from_f32(self.weight[e] * s), x);
+                    axpy_fixed::<T, C>(&mut buffer[p * c..p * c + c], T::from_f32(self.weight[e] * s), x);
                 }
             }
         });
@@ -403,7 +423,7 @@ impl Lattice {
                     acc.copy_from_slice(&old[p * c..p * c + c]);
                     for &q in pair {
                         if q != NONE {
-                            axpy(acc, half, &old[q as usize * c..q as usize * c + c]);
+                            axpy_fixed::<T, C>(acc, half, &old[q as usize * c..q as usize * c + c]);
                         }
                     }
                 },
@@ -412,12 +432,15 @@ impl Lattice {
         }
         workspace.a = values;
         workspace.b = next;
+        workspace.alpha = 1.0 / (1.0 + 2f64.powi(-(d as i32)));
     }
 
     /// The last phase for point `i`: `out = s_out_i (α Σ_r b_r V(v_r) − w_self_i s_in_i x_i)`, from the blurred
-    /// lattice values of [`Lattice::splat_blur`] (`input` and `scaling` as given to it).
+    /// lattice values of [`Lattice::splat_blur`] (`input` and `scaling` as given to it). `C` is the value count
+    /// when fixed at compile time (0: `filtered`'s, at run time); fixed, the loops unroll and `out` stays in
+    /// registers.
     #[inline]
-    pub fn slice_point<T: Real>(
+    pub fn slice_point<T: Real, const C: usize>(
         &self,
         filtered: &Filtered<'_, T>,
         i: usize,
@@ -425,21 +448,40 @@ impl Lattice {
         input: &[T],
         scaling: &Scaling,
     ) {
-        let (d, c) = (self.d, filtered.channels);
-        let alpha = T::from_f64(1.0 / (1.0 + 2f64.powi(-(d as i32))));
-        out.fill(T::ZERO);
-        for r in 0..=d {
-            let e = i * (d + 1) + r;
-            let p = self.vertex[e] as usize;
-            axpy(out, T::from_f32(self.weight[e]) * alpha, &filtered.values[p * c..p * c + c]);
-        }
-        if let Some(w) = scaling.subtract_self {
+        let d = self.d;
+        let s_out = T::from_f32(scaling.output.map_or(1.0, |f| f[i]));
+        let scale = T::from_f64(filtered.alpha) * s_out;
+        let vertices = &self.vertex[i * (d + 1)..(i + 1) * (d + 1)];
+        let weights = &self.weight[i * (d + 1)..(i + 1) * (d + 1)];
+        let own = scaling.subtract_self.map(|w| {
             let s_in = scaling.input.map_or(1.0, |f| f[i]);
-            axpy(out, -T::from_f32(w[i] * s_in), &input[i * c..i * c + c]);
-        }
-        if let Some(s_out) = scaling.output {
-            let s = T::from_f32(s_out[i]);
-            out.iter_mut().for_each(|v| *v = *v * s);
+            -(T::from_f32(w[i] * s_in) * s_out)
+        });
+        if C == 0 {
+            let c = filtered.channels;
+            out.fill(T::ZERO);
+            for (&p, &b) in vertices.iter().zip(weights) {
+                axpy(out, T::from_f32(b) * scale, &filtered.values[p as usize * c..p as usize * c + c]);
+            }
+            if let Some(w) = own {
+                axpy(out, w, &input[i * c..i * c + c]);
+            }
+        } else {
+            // A local accumulator: the compiler cannot prove `out` apart from the lattice values, and without that
+            // the unrolled loop stayed scalar.
+            let mut acc = [T::ZERO; C];
+            for (&p, &b) in vertices.iter().zip(weights) {
+                let w = T::from_f32(b) * scale;
+                for (a, &v) in acc.iter_mut().zip(&filtered.values[p as usize * C..p as usize * C + C]) {
+                    *a += w * v;
+                }
+            }
+            if let Some(w) = own {
+                for (a, &v) in acc.iter_mut().zip(&input[i * C..i * C + C]) {
+                    *a += w * v;
+                }
+            }
+            out.copy_from_slice(&acc);
         }
     }
 }
@@ -449,6 +491,8 @@ impl Lattice {
 pub struct Filtered<'a, T> {
     values: &'a [T],
     channels: usize,
+    /// The lattice's final scaling `1 / (1 + 2^-d)`.
+    alpha: f64,
 }
 
 /// Optional per-point factors applied around the filter (see [`Lattice::filter_into`]).
@@ -468,12 +512,28 @@ pub struct Workspace<T> {
     a: Vec<T>,
     b: Vec<T>,
     partial: Vec<Vec<T>>,
+    alpha: f64,
 }
 
 impl<T> Workspace<T> {
     /// The values of the last [`Lattice::splat_blur`] with `channels` values per point.
     pub fn filtered(&self, channels: usize) -> Filtered<'_, T> {
-        Filtered { values: &self.a, channels }
+        Filtered { values: &self.a, channels, alpha: self.alpha }
+    }
+}
+
+/// `out += w · x` for `C` values (0: as many as `out` has). With `C` fixed, `x` is copied to a local first: the
+/// compiler cannot tell the two slices apart, and without that the unrolled loop stayed scalar.
+#[inline(always)]
+fn axpy_fixed<T: Real, const C: usize>(out: &mut [T], w: T, x: &[T]) {
+    if C == 0 {
+        axpy(out, w, x);
+    } else {
+        let mut local = [T::ZERO; C];
+        local.copy_from_slice(&x[..C]);
+        for (o, &v) in out[..C].iter_mut().zip(&local) {
+            *o += w * v;
+        }
     }
 }
 

@@ -341,39 +341,69 @@ impl DenseCrf {
             (Some(_), Some(_)) => Vec::new(),
             _ => self.terms.iter().map(|t| column_major(&self.compatibility.times(&t.weight), l)).collect(),
         };
-        next.par_chunks_mut(l).with_min_len(512).enumerate().for_each_init(
-            || vec![T::ZERO; 2 * l],
-            |scratch, (i, z_i)| {
-                let (p, m) = scratch.split_at_mut(l);
-                let u_i = &unary[i * l..(i + 1) * l];
-                let terms = self.terms.iter().zip(workspaces);
-                match (&scalar_weights, potts) {
-                    (Some(w), Some(a)) => {
-                        p.fill(T::ZERO);
-                        for ((term, workspace), &w_k) in terms.zip(w) {
-                            term.kernel.message(workspace, q, i, m);
-                            for (pv, &mv) in p.iter_mut().zip(m.iter()) {
-                                *pv += w_k * mv;
-                            }
-                        }
-                        let sum = p.iter().fold(T::ZERO, |s, &v| s + v);
-                        for ((zv, &pv), &u) in z_i.iter_mut().zip(p.iter()).zip(u_i) {
-                            *zv = -u - a * (sum - pv);
-                        }
-                    }
-                    _ => {
-                        for (zv, &u) in z_i.iter_mut().zip(u_i) {
-                            *zv = -u;
-                        }
-                        for ((term, workspace), columns) in terms.zip(&combined) {
-                            term.kernel.message(workspace, q, i, m);
-                            subtract_matvec(columns, m, z_i);
-                        }
+        let update =
+            Update { unary, q, workspaces, scalar_weights: scalar_weights.as_deref(), potts, combined: &combined };
+        let pixels = next.par_chunks_mut(l).with_min_len(512).enumerate();
+        // The MINC class count gets its own compiled copy (fixed loop bounds: unrolled, in registers).
+        match l {
+            23 => {
+                pixels.for_each_init(|| vec![T::ZERO; 2 * l], |s, (i, z)| self.update_pixel::<T, 23>(&update, i, z, s))
+            }
+            _ => pixels.for_each_init(|| vec![T::ZERO; 2 * l], |s, (i, z)| self.update_pixel::<T, 0>(&update, i, z, s)),
+        }
+    }
+
+    /// Pixel i of a mean-field step: its messages, weighting, compatibility, unary and softmax, into `z_i`.
+    #[inline(always)]
+    fn update_pixel<T: Real, const C: usize>(&self, u: &Update<'_, T>, i: usize, z_i: &mut [T], scratch: &mut [T]) {
+        if C == 0 {
+            let (p, m) = scratch.split_at_mut(self.classes);
+            self.update_pixel_in::<T, C>(u, i, z_i, p, m);
+        } else {
+            // Locals the compiler can tell apart from the images (with slices the unrolled loops stayed scalar).
+            let (mut p, mut m, mut z) = ([T::ZERO; C], [T::ZERO; C], [T::ZERO; C]);
+            self.update_pixel_in::<T, C>(u, i, &mut z, &mut p, &mut m);
+            z_i.copy_from_slice(&z);
+        }
+    }
+
+    #[inline(always)]
+    fn update_pixel_in<T: Real, const C: usize>(
+        &self,
+        u: &Update<'_, T>,
+        i: usize,
+        z_i: &mut [T],
+        p: &mut [T],
+        m: &mut [T],
+    ) {
+        let l = if C == 0 { self.classes } else { C };
+        let u_i = &u.unary[i * l..(i + 1) * l];
+        let terms = self.terms.iter().zip(u.workspaces);
+        match (u.scalar_weights, u.potts) {
+            (Some(w), Some(a)) => {
+                p.fill(T::ZERO);
+                for ((term, workspace), &w_k) in terms.zip(w) {
+                    term.kernel.message::<T, C>(workspace, u.q, i, m);
+                    for (pv, &mv) in p.iter_mut().zip(m.iter()) {
+                        *pv += w_k * mv;
                     }
                 }
-                softmax_row(z_i);
-            },
-        );
+                let sum = p.iter().fold(T::ZERO, |s, &v| s + v);
+                for ((zv, &pv), &uv) in z_i.iter_mut().zip(p.iter()).zip(u_i) {
+                    *zv = -uv - a * (sum - pv);
+                }
+            }
+            _ => {
+                for (zv, &uv) in z_i.iter_mut().zip(u_i) {
+                    *zv = -uv;
+                }
+                for ((term, workspace), columns) in terms.zip(u.combined) {
+                    term.kernel.message::<T, C>(workspace, u.q, i, m);
+                    subtract_matvec(columns, m, z_i);
+                }
+            }
+        }
+        softmax_row(z_i);
     }
 
     /// Backpropagates `grad_q` (∂L/∂Q^T, n × L) through all iterations of `trace`.
@@ -464,6 +494,19 @@ fn add_into(a: &mut [f64], b: &[f64]) {
     for (x, &y) in a.iter_mut().zip(b) {
         *x += y;
     }
+}
+
+/// What every pixel of one mean-field step reads.
+struct Update<'a, T> {
+    unary: &'a [T],
+    q: &'a [T],
+    workspaces: &'a [KernelWorkspace<T>],
+    /// The terms' weights when all are scalar.
+    scalar_weights: Option<&'a [T]>,
+    /// μ's off-diagonal value when μ is Potts.
+    potts: Option<T>,
+    /// Otherwise the products μ W_k, column-major.
+    combined: &'a [Vec<T>],
 }
 
 /// Buffers reused across mean-field steps.
