@@ -42,20 +42,45 @@ impl SemanticCloud {
         let classes = probabilities.classes();
         let cam = view.camera;
         let stride = stride.max(1) as usize;
-        let mut cloud = SemanticCloud { classes, ..Default::default() };
-        for y in (0..h).step_by(stride) {
-            for x in (0..w).step_by(stride) {
-                let d = view.depth.raw.data()[(y * w + x) as usize] as f32 / view.depth.scale;
-                if !(d > min_depth && d < max_depth) {
-                    continue;
+        // Pixel-major probabilities: a point copies one contiguous row instead of gathering one value from each
+        // of the class planes (23 cache misses per point at 640×480).
+        let (pw, ph) = (probabilities.width() as usize, probabilities.height() as usize);
+        let planes = probabilities.data();
+        let mut rows = vec![0f32; planes.len()];
+        rows.par_chunks_mut(classes.max(1) * pw).enumerate().for_each(|(py, row)| {
+            for (c, plane) in planes.chunks_exact(pw * ph).enumerate() {
+                for (px, &v) in plane[py * pw..(py + 1) * pw].iter().enumerate() {
+                    row[px * classes + c] = v;
                 }
-                let p = cam.unproject(&nalgebra::Point2::new(x as f64, y as f64), d as f64);
-                cloud.points_camera.push([p.x as f32, p.y as f32, p.z as f32]);
-                let c = view.colour.pixel(x, y);
-                cloud.colours.push([c[0], c[1], c[2]]);
-                let (px, py) = probabilities.pixel_for(x, y, w, h);
-                cloud.probabilities.extend((0..classes).map(|c| probabilities.at(px, py, c)));
             }
+        });
+        // Image rows in parallel, concatenated in order.
+        let parts: Vec<SemanticCloud> = (0..h as usize)
+            .into_par_iter()
+            .step_by(stride)
+            .map(|y| {
+                let mut part = SemanticCloud { classes, ..Default::default() };
+                for x in (0..w as usize).step_by(stride) {
+                    let d = view.depth.raw.data()[y * w as usize + x] as f32 / view.depth.scale;
+                    if !(d > min_depth && d < max_depth) {
+                        continue;
+                    }
+                    let p = cam.unproject(&nalgebra::Point2::new(x as f64, y as f64), d as f64);
+                    part.points_camera.push([p.x as f32, p.y as f32, p.z as f32]);
+                    let c = view.colour.pixel(x as u32, y as u32);
+                    part.colours.push([c[0], c[1], c[2]]);
+                    let (px, py) = probabilities.pixel_for(x as u32, y as u32, w, h);
+                    let at = (py as usize * pw + px as usize) * classes;
+                    part.probabilities.extend_from_slice(&rows[at..at + classes]);
+                }
+                part
+            })
+            .collect();
+        let mut cloud = SemanticCloud { classes, ..Default::default() };
+        for part in parts {
+            cloud.points_camera.extend(part.points_camera);
+            cloud.colours.extend(part.colours);
+            cloud.probabilities.extend(part.probabilities);
         }
         cloud
     }
@@ -101,18 +126,23 @@ pub fn fuse(
     }
     let pose = view.world_from_camera.cast::<f32>();
     // Voxel of each point, then points grouped by voxel: one factor per voxel and keyframe.
-    let mut keyed: Vec<(u32, u16, u32)> = Vec::with_capacity(cloud.len());
-    let mut outside = 0;
-    for (k, p) in cloud.points_camera.iter().enumerate() {
-        let q = pose * Point3::from(Vector3::from(*p));
-        let v =
-            [(q.x / voxel_size).floor() as i32, (q.y / voxel_size).floor() as i32, (q.z / voxel_size).floor() as i32];
-        let (b, i) = split_voxel(v);
-        match grid.find(&b) {
-            Some(index) => keyed.push((index, i as u16, k as u32)),
-            None => outside += 1,
-        }
-    }
+    let grid_ref = &*grid;
+    let mut keyed: Vec<(u32, u16, u32)> = cloud
+        .points_camera
+        .par_iter()
+        .enumerate()
+        .filter_map(|(k, p)| {
+            let q = pose * Point3::from(Vector3::from(*p));
+            let v = [
+                (q.x / voxel_size).floor() as i32,
+                (q.y / voxel_size).floor() as i32,
+                (q.z / voxel_size).floor() as i32,
+            ];
+            let (b, i) = split_voxel(v);
+            grid_ref.find(&b).map(|index| (index, i as u16, k as u32))
+        })
+        .collect();
+    let outside = cloud.len() - keyed.len();
     keyed.par_sort_unstable();
     // Ranges of `keyed` per block, for parallel updates of disjoint blocks.
     let mut ranges: Vec<(u32, usize, usize)> = Vec::new();
@@ -157,4 +187,47 @@ pub fn fuse(
         })
         .sum();
     Ok(FusionStats { points: cloud.len(), voxels, outside })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use matfusion_core::{DepthImage, Image, PinholeCamera, Pose};
+
+    #[test]
+    fn a_semantic_cloud_has_each_valid_pixels_point_colour_and_probabilities() {
+        let (w, h, classes) = (40u32, 30u32, 5usize);
+        let depth: Vec<u16> = (0..w * h).map(|i| if i % 7 == 0 { 0 } else { 2000 + (i % 13) as u16 * 50 }).collect();
+        let depth = DepthImage::new(Image::from_vec(w, h, 1, depth).unwrap(), 1000.0).unwrap();
+        let colour = Image::from_vec(w, h, 3, (0..w * h * 3).map(|i| (i % 251) as u8).collect()).unwrap();
+        let camera = PinholeCamera::new(w, h, 30.0, 31.0, 19.5, 14.5);
+        let pose = Pose::identity();
+        let view = DepthView { depth: &depth, colour: &colour, camera: &camera, world_from_camera: &pose };
+        // A probability image of another size (as a network's output): 13 × 9, planar.
+        let (pw, ph) = (13u32, 9u32);
+        let data = (0..classes * (pw * ph) as usize).map(|i| (i % 97) as f32 / 97.0).collect();
+        let probabilities = ClassProbabilities::new(pw, ph, classes, data).unwrap();
+        for stride in [1u32, 3] {
+            let cloud = SemanticCloud::from_view(&view, &probabilities, 0.1, 10.0, stride);
+            let mut k = 0;
+            for y in (0..h).step_by(stride as usize) {
+                for x in (0..w).step_by(stride as usize) {
+                    let d = depth.raw.data()[(y * w + x) as usize] as f32 / 1000.0;
+                    if d == 0.0 {
+                        continue;
+                    }
+                    let p = camera.unproject(&nalgebra::Point2::new(x as f64, y as f64), d as f64);
+                    assert_eq!(cloud.points_camera[k], [p.x as f32, p.y as f32, p.z as f32]);
+                    let c = colour.pixel(x, y);
+                    assert_eq!(cloud.colours[k], [c[0], c[1], c[2]]);
+                    let (px, py) = probabilities.pixel_for(x, y, w, h);
+                    for class in 0..classes {
+                        assert_eq!(cloud.probabilities[k * classes + class], probabilities.at(px, py, class));
+                    }
+                    k += 1;
+                }
+            }
+            assert_eq!(cloud.len(), k, "stride {stride}");
+        }
+    }
 }
