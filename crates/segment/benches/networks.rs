@@ -11,7 +11,7 @@ use std::path::PathBuf;
 use std::process::Command;
 use std::time::Instant;
 
-use burn::tensor::{Device, Distribution, Tensor};
+use burn::tensor::{Device, Distribution, Tensor, TensorData};
 use matfusion_segment::data::{render_synthetic, SyntheticData};
 use matfusion_segment::train::evaluate;
 use matfusion_segment::{Architecture, CrfRnn, CrfRnnConfig, Network, SegmentationModel};
@@ -52,6 +52,28 @@ fn ort_ms(python: &PathBuf, h: usize, w: usize, repeats: usize) -> Option<f64> {
     text.lines().find_map(|l| l.strip_prefix(&key)).and_then(|v| v.trim().parse().ok())
 }
 
+/// A real TUM fr1 frame resized (nearest neighbour) to `w × h`, planar RGB 0–255; uniform noise when the shared
+/// data is missing (then the CRF figures are a worst case, said on the output).
+fn real_frame(w: usize, h: usize) -> Vec<f32> {
+    let path = PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+        .join("../../../shared/data/tum_fr1_rpy_head/rgb/1305031237.493702.png");
+    let Ok(rgb) = matfusion_io::images::read_colour(&path) else {
+        println!("crf_image: uniform noise ({} unreadable)", path.display());
+        return matfusion_crf::testing::uniform_f32(9, 3 * w * h).iter().map(|v| 255.0 * v).collect();
+    };
+    let (iw, ih) = (rgb.width() as usize, rgb.height() as usize);
+    let mut planar = vec![0f32; 3 * w * h];
+    for y in 0..h {
+        for x in 0..w {
+            let p = rgb.pixel((x * iw / w) as u32, (y * ih / h) as u32);
+            for c in 0..3 {
+                planar[c * w * h + y * w + x] = p[c] as f32;
+            }
+        }
+    }
+    planar
+}
+
 fn speed() {
     let device = Device::flex();
     let repeats: usize = std::env::var("NET_BENCH_REPEATS").ok().and_then(|v| v.parse().ok()).unwrap_or(3);
@@ -66,7 +88,9 @@ fn speed() {
         let crf = CrfRnn::new(23, CrfRnnConfig::default(), &device);
         for (h, w) in [(224usize, 224usize), (240, 320), (500, 500)] {
             let input = Tensor::<4>::random([1, 3, h, w], Distribution::Uniform(-1.0, 1.0), &device);
-            let image = Tensor::<4>::random([1, 3, h, w], Distribution::Uniform(0.0, 255.0), &device);
+            // The CRF's cost follows the image (its bilateral lattice has a point per distinct colour cell): a real
+            // TUM frame, not noise, which would give every pixel its own cell.
+            let image = Tensor::<4>::from_data(TensorData::new(real_frame(w, h), [1, 3, h, w]), &device);
             let _ = net.forward(input.clone()).into_data(); // warm-up
             let (mut plain, mut with_crf) = (Vec::new(), Vec::new());
             for _ in 0..repeats {
