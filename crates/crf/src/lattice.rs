@@ -227,7 +227,7 @@ impl Lattice {
         // Path weights of one simplex: for each vertex its self weight, for each pair r < s the weight both ways.
         // They depend on the simplex only (its vertices fix its edge axes), and neighbouring pixels mostly share
         // simplices, so they are computed once per distinct simplex.
-        let block = |i: usize, out: &mut Vec<f64>| {
+        let block = |i: usize, out: &mut Vec<f64>, walk: &dyn Fn(u32, &[i8]) -> f64| {
             let vertices = &self.vertex[i * (d + 1)..(i + 1) * (d + 1)];
             let axes = &self.step_axis[i * (d + 1)..(i + 1) * (d + 1)];
             let mut moves = [0i8; MAX_DIM + 1];
@@ -268,6 +268,21 @@ impl Lattice {
                 }
             }
         };
+        // Inside the lattice every path exists and weighs 2^-steps: the same block for every simplex there. A point
+        // is inside when every point within d steps of it has all its 2(d + 1) neighbours (a walk has at most d + 1
+        // steps); found by d rounds over the neighbour table, so most pixels need no walks at all.
+        let all_neighbours = |p: usize, ok: &dyn Fn(u32) -> bool| {
+            (0..=d).all(|j| self.neighbours[j * m + p].iter().all(|&q| q != NONE && ok(q)))
+        };
+        let mut inside: Vec<bool> = (0..m).into_par_iter().map(|p| all_neighbours(p, &|_| true)).collect();
+        for _ in 0..d {
+            let previous = &inside;
+            inside =
+                (0..m).into_par_iter().map(|p| previous[p] && all_neighbours(p, &|q| previous[q as usize])).collect();
+        }
+        let free_walk = |_: u32, moves: &[i8]| 0.5f64.powi(moves.iter().filter(|&&mv| mv != 0).count() as i32);
+        let mut interior = Vec::new();
+        block(0, &mut interior, &free_walk);
         // Pixels in contiguous pieces in parallel; within a piece each distinct simplex's block is computed once
         // (image neighbours mostly share simplices: the previous pixel's is checked before the map).
         let size = (d + 1) * (d + 2) / 2;
@@ -281,19 +296,23 @@ impl Lattice {
             for (j, out) in piece_out.iter_mut().enumerate() {
                 let i = k * piece + j;
                 let vertices = &self.vertex[i * (d + 1)..(i + 1) * (d + 1)];
-                let at = match last {
-                    Some((previous, at)) if previous == vertices => at,
-                    _ => {
-                        let at = *seen.entry(vertices).or_insert_with(|| {
-                            let at = blocks.len();
-                            block(i, &mut blocks);
+                let paths = if vertices.iter().all(|&v| inside[v as usize]) {
+                    &interior[..]
+                } else {
+                    let at = match last {
+                        Some((previous, at)) if previous == vertices => at,
+                        _ => {
+                            let at = *seen.entry(vertices).or_insert_with(|| {
+                                let at = blocks.len();
+                                block(i, &mut blocks, &walk);
+                                at
+                            });
+                            last = Some((vertices, at));
                             at
-                        });
-                        last = Some((vertices, at));
-                        at
-                    }
+                        }
+                    };
+                    &blocks[at..at + size]
                 };
-                let paths = &blocks[at..at + size];
                 let b = &self.weight[i * (d + 1)..(i + 1) * (d + 1)];
                 let (mut sum, mut next) = (0.0f64, 0);
                 for r in 0..=d {

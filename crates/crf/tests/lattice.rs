@@ -136,6 +136,30 @@ fn self_weights_equal_the_filter_diagonal() {
 }
 
 #[test]
+fn self_weights_equal_the_filter_diagonal_inside_dense_lattices() {
+    // Dense point sets, where most lattice points have all their neighbours (the case computed without walks):
+    // a 60 × 45 pixel grid (d = 2) and a 16³ volume (d = 3), one unit apart in feature space.
+    let grid = matfusion_crf::kernel::position_features(60, 45, 1.0);
+    let volume: Vec<f32> =
+        (0..16 * 16 * 16).flat_map(|i| [(i % 16) as f32, (i / 16 % 16) as f32, (i / 256) as f32]).collect();
+    for (d, features) in [(2usize, grid), (3, volume)] {
+        let lattice = Lattice::new(&features, d).unwrap();
+        let n = lattice.len();
+        let weights = lattice.self_weights();
+        for i in (0..n).step_by(37) {
+            let mut impulse = vec![0.0f64; n];
+            impulse[i] = 1.0;
+            let diagonal = lattice.filter(&impulse, 1, false)[i];
+            assert!(
+                (diagonal - weights[i] as f64).abs() < 1e-5 * diagonal,
+                "d = {d}, point {i}: {diagonal} vs {}",
+                weights[i]
+            );
+        }
+    }
+}
+
+#[test]
 fn excluding_self_removes_the_diagonal() {
     let features = bilateral(12, 10, 3.0, 10.0);
     let with_self = Kernel::new(&features, 5, Normalization::None, false).unwrap();
