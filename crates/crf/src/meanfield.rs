@@ -133,14 +133,15 @@ fn subtract_matvec<T: Real>(columns: &[T], x: &[T], out: &mut [T]) {
 
 #[inline(always)]
 fn subtract_matvec_fixed<T: Real, const L: usize>(columns: &[T], x: &[T], out: &mut [T]) {
-    let mut acc: [T; L] = out.try_into().unwrap();
+    // A local accumulator with a compile-time length: unrolled, in registers.
+    let mut acc = [T::ZERO; L];
+    acc.copy_from_slice(&out[..L]);
     for (column, &xj) in columns.chunks_exact(L).zip(x) {
-        let column: &[T; L] = column.try_into().unwrap();
-        for k in 0..L {
-            acc[k] += -(xj * column[k]);
+        for (a, &c) in acc.iter_mut().zip(&column[..L]) {
+            *a += -(xj * c);
         }
     }
-    out.copy_from_slice(&acc);
+    out[..L].copy_from_slice(&acc);
 }
 
 #[inline]
