@@ -114,25 +114,27 @@ fn lattice_approximates_exact_dense_gaussian_filtering() {
     }
 }
 
+/// Checks `self_weights` against the filter's response to an impulse at every `step`-th point.
+fn assert_self_weights_are_the_diagonal(d: usize, features: &[f32], step: usize) {
+    let lattice = Lattice::new(features, d).unwrap();
+    let n = lattice.len();
+    let weights = lattice.self_weights();
+    for i in (0..n).step_by(step) {
+        let mut impulse = vec![0.0f64; n];
+        impulse[i] = 1.0;
+        let diagonal = lattice.filter(&impulse, 1, false)[i];
+        assert!(
+            (diagonal - weights[i] as f64).abs() < 1e-5 * diagonal,
+            "d = {d}, point {i}: {diagonal} vs {}",
+            weights[i]
+        );
+    }
+}
+
 #[test]
 fn self_weights_equal_the_filter_diagonal() {
-    for (d, features) in
-        [(2usize, matfusion_crf::kernel::position_features(16, 12, 1.5)), (5, bilateral(16, 12, 3.0, 10.0))]
-    {
-        let lattice = Lattice::new(&features, d).unwrap();
-        let n = lattice.len();
-        let weights = lattice.self_weights();
-        for i in 0..n {
-            let mut impulse = vec![0.0f64; n];
-            impulse[i] = 1.0;
-            let diagonal = lattice.filter(&impulse, 1, false)[i];
-            assert!(
-                (diagonal - weights[i] as f64).abs() < 1e-5 * diagonal,
-                "d = {d}, pixel {i}: {diagonal} vs {}",
-                weights[i]
-            );
-        }
-    }
+    assert_self_weights_are_the_diagonal(2, &matfusion_crf::kernel::position_features(16, 12, 1.5), 1);
+    assert_self_weights_are_the_diagonal(5, &bilateral(16, 12, 3.0, 10.0), 1);
 }
 
 #[test]
@@ -142,21 +144,8 @@ fn self_weights_equal_the_filter_diagonal_inside_dense_lattices() {
     let grid = matfusion_crf::kernel::position_features(60, 45, 1.0);
     let volume: Vec<f32> =
         (0..16 * 16 * 16).flat_map(|i| [(i % 16) as f32, (i / 16 % 16) as f32, (i / 256) as f32]).collect();
-    for (d, features) in [(2usize, grid), (3, volume)] {
-        let lattice = Lattice::new(&features, d).unwrap();
-        let n = lattice.len();
-        let weights = lattice.self_weights();
-        for i in (0..n).step_by(37) {
-            let mut impulse = vec![0.0f64; n];
-            impulse[i] = 1.0;
-            let diagonal = lattice.filter(&impulse, 1, false)[i];
-            assert!(
-                (diagonal - weights[i] as f64).abs() < 1e-5 * diagonal,
-                "d = {d}, point {i}: {diagonal} vs {}",
-                weights[i]
-            );
-        }
-    }
+    assert_self_weights_are_the_diagonal(2, &grid, 37);
+    assert_self_weights_are_the_diagonal(3, &volume, 37);
 }
 
 #[test]
