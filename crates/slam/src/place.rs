@@ -117,8 +117,13 @@ impl Vocabulary {
     }
 }
 
+/// The word nearest to `d` (the first of equals) and its distance; vocabularies have at least two words.
 fn nearest(words: &[Descriptor], d: &Descriptor) -> (usize, u32) {
-    words.iter().enumerate().map(|(i, w)| (i, hamming(w, d))).min_by_key(|e| e.1).expect("vocabulary is not empty")
+    words
+        .iter()
+        .enumerate()
+        .map(|(i, w)| (i, hamming(w, d)))
+        .fold((0, u32::MAX), |best, e| if e.1 < best.1 { e } else { best })
 }
 
 impl BowVector {

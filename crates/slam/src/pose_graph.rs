@@ -124,8 +124,11 @@ impl Structure {
     }
 
     /// Adds the 6×6 block `m` at block row `i`, block column `j` (`i ≤ j`), upper triangle only on the diagonal.
-    fn add_block(&self, values: &mut [f64], i: usize, j: usize, m: &Matrix6<f64>) {
-        let k = self.column_blocks[j].binary_search(&i).expect("block in the structure");
+    /// The structure is built from the same edges, so a missing block is an internal error, reported as one.
+    fn add_block(&self, values: &mut [f64], i: usize, j: usize, m: &Matrix6<f64>) -> Result<(), SlamError> {
+        let k = self.column_blocks[j]
+            .binary_search(&i)
+            .map_err(|_| SlamError::PoseGraph(format!("block ({i}, {j}) is not in the sparse structure")))?;
         for c in 0..6 {
             let start = self.column_offsets[6 * j + c] + 6 * k;
             let height = if i == j { c + 1 } else { 6 };
@@ -133,6 +136,7 @@ impl Structure {
                 values[start + r] += m[(r, c)];
             }
         }
+        Ok(())
     }
 }
 
@@ -250,7 +254,7 @@ impl PoseGraph {
         let mut nu = 2.0;
         while summary.iterations < config.max_iterations {
             summary.iterations += 1;
-            let (mut values, gradient) = self.normal_equations(structure);
+            let (mut values, gradient) = self.normal_equations(structure)?;
             let mean_diagonal =
                 (0..n).map(|c| values[structure.column_offsets[c] + diagonal_row(structure, c)]).sum::<f64>()
                     / n as f64;
@@ -301,7 +305,7 @@ impl PoseGraph {
     }
 
     /// `JᵀWJ` (upper triangle, in the structure's CSC order) and `JᵀWe`, with robust weights.
-    fn normal_equations(&self, structure: &Structure) -> (Vec<f64>, Vec<f64>) {
+    fn normal_equations(&self, structure: &Structure) -> Result<(Vec<f64>, Vec<f64>), SlamError> {
         let n = 6 * (self.nodes.len() - 1);
         let mut values = vec![0.0; structure.matrix.row_idx().len()];
         let mut gradient = vec![0.0; n];
@@ -323,12 +327,12 @@ impl PoseGraph {
                 for &(b, jb) in &blocks {
                     let Some(b) = b else { continue };
                     if a <= b {
-                        structure.add_block(&mut values, a, b, &(ja.transpose() * omega * jb));
+                        structure.add_block(&mut values, a, b, &(ja.transpose() * omega * jb))?;
                     }
                 }
             }
         }
-        (values, gradient)
+        Ok((values, gradient))
     }
 }
 
