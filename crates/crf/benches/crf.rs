@@ -8,7 +8,7 @@ use std::time::Instant;
 
 use matfusion_crf::kernel::{bilateral_features, position_features};
 use matfusion_crf::{
-    infer, ClassMatrix, DenseCrf, DenseCrfConfig, DepthPositions, Kernel, Normalization, PairwiseTerm,
+    infer, ClassMatrix, DenseCrf, DenseCrfConfig, DepthPositions, Kernel, KernelWorkspace, Normalization, PairwiseTerm,
 };
 
 fn noise(seed: u64, n: usize) -> Vec<f32> {
@@ -144,6 +144,12 @@ fn main() {
         println!("{tag}_gauss_lattice_points: {}", gauss.lattice().lattice_points());
         println!("{tag}_bilateral_filter_ms: {:.1}", median_ms(|| drop(bilateral.apply(&q, labels, false)), reps));
         println!("{tag}_gauss_filter_ms: {:.1}", median_ms(|| drop(gauss.apply(&q, labels, false)), reps));
+        // The filters' first two phases alone (the rest of `*_filter_ms` is the slice into a message image).
+        for (name, kernel) in [("bilateral", &bilateral), ("gauss", &gauss)] {
+            let mut workspace = KernelWorkspace::default();
+            let ms = median_ms(|| kernel.prepare(&q, labels, &mut workspace), reps);
+            println!("{tag}_{name}_splat_blur_ms: {ms:.1}");
+        }
         // Depth-aware (6-D appearance, 3-D smoothness) on a synthetic slanted plane.
         let depth = DepthPositions {
             depth_m: (0..n).map(|i| 1.0 + 2.0 * (i % w) as f32 / w as f32).collect(),

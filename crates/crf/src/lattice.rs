@@ -8,7 +8,7 @@
 //! are vectorised over the value dimension (the classes).
 
 use std::collections::HashMap;
-use std::hash::{BuildHasherDefault, Hasher};
+use std::hash::{BuildHasherDefault, Hash, Hasher};
 
 use rayon::prelude::*;
 
@@ -21,8 +21,27 @@ pub const MAX_DIM: usize = 16;
 const NONE: u32 = u32::MAX;
 
 /// A lattice point's coordinates (the first d of d + 1; the last is implied by the zero sum), four i16 per word.
-#[derive(Clone, Copy, PartialEq, Eq, Hash)]
+#[derive(Clone, Copy, Eq)]
 struct Key<const W: usize>([u64; W]);
+
+impl<const W: usize> Hash for Key<W> {
+    /// The words themselves (the derived hash adds a length and goes through bytes).
+    #[inline(always)]
+    fn hash<H: Hasher>(&self, state: &mut H) {
+        for &word in &self.0 {
+            state.write_u64(word);
+        }
+    }
+}
+
+impl<const W: usize> PartialEq for Key<W> {
+    /// Word by word without branches: the derived comparison of a const-length array went through a byte
+    /// comparison call, a tenth of the lattice construction time.
+    #[inline(always)]
+    fn eq(&self, other: &Self) -> bool {
+        self.0.iter().zip(&other.0).fold(0, |differ, (a, b)| differ | (a ^ b)) == 0
+    }
+}
 
 impl<const W: usize> Key<W> {
     fn from_coords(c: &[i16]) -> Self {
@@ -208,63 +227,56 @@ impl Lattice {
     pub fn self_weights(&self) -> Vec<f32> {
         let (d, m) = (self.d, self.m);
         let alpha = 1.0 / (1.0 + 2f64.powi(-(d as i32)));
-        // Weight of the path from `from` that moves by `moves[j]` (0 stay, 1 = n2, −1 = n1) along each axis j.
-        let walk = |from: u32, moves: &[i8]| -> f64 {
-            let (mut p, mut w) = (from, 1.0);
-            for (j, &mv) in moves.iter().enumerate() {
-                if mv == 0 {
-                    continue;
-                }
-                let pair = self.neighbours[j * m + p as usize];
-                p = if mv > 0 { pair[1] } else { pair[0] };
+        let v = d + 1;
+        // The neighbour table point-major for the walks: the steps of the many walks that start at one point read
+        // one cache line.
+        let by_point: Vec<[u32; 2]> =
+            (0..m * v).into_par_iter().map(|k| self.neighbours[(k % v) * m + k / v]).collect();
+        // Weight of the path from `from` that takes one step along each axis of `axes` (ascending: the blur's
+        // order), all `n2` steps when `up`, else all `n1`: 2^-steps when every point on it exists, else 0.
+        let walk = |from: u32, axes: &[u8], up: bool| -> f64 {
+            let mut p = from;
+            for &j in axes {
+                p = by_point[p as usize * v + j as usize][up as usize];
                 if p == NONE {
                     return 0.0;
                 }
-                w *= 0.5;
             }
-            w
+            0.5f64.powi(axes.len() as i32)
         };
         // Path weights of one simplex: for each vertex its self weight, for each pair r < s the weight both ways.
         // They depend on the simplex only (its vertices fix its edge axes), and neighbouring pixels mostly share
-        // simplices, so they are computed once per distinct simplex.
-        let block = |i: usize, out: &mut Vec<f64>, walk: &dyn Fn(u32, &[i8]) -> f64| {
-            let vertices = &self.vertex[i * (d + 1)..(i + 1) * (d + 1)];
-            let axes = &self.step_axis[i * (d + 1)..(i + 1) * (d + 1)];
-            let mut moves = [0i8; MAX_DIM + 1];
-            let moves = &mut moves[..=d];
-            for r in 0..=d {
+        // simplices, so they are computed once per distinct simplex. Every path moves one way only: the edge path
+        // from r to s takes `n2` steps along the edge axes a_r … a_{s−1}, the other path `n1` steps along the rest;
+        // from s to r the same axes the other way round.
+        let block = |i: usize, out: &mut Vec<f64>, walk: &dyn Fn(u32, &[u8], bool) -> f64| {
+            let vertices = &self.vertex[i * v..(i + 1) * v];
+            let edge_axes = &self.step_axis[i * v..(i + 1) * v];
+            let all: Vec<u8> = (0..v as u8).collect();
+            let (mut edges, mut rest) = ([0u8; MAX_DIM + 1], [0u8; MAX_DIM + 1]);
+            for r in 0..v {
                 // r to itself: stay, or a full cycle either way.
-                moves.fill(1);
-                let up = walk(vertices[r], moves);
-                moves.fill(-1);
-                out.push(1.0 + up + walk(vertices[r], moves));
-                for s in r + 1..=d {
-                    // From r to s and from s to r, each by the edge path or the complementary path.
-                    let mut both = 0.0;
-                    for forward in [true, false] {
-                        for edges in [true, false] {
-                            let rest = if edges {
-                                0
-                            } else if forward {
-                                -1
-                            } else {
-                                1
-                            };
-                            moves.fill(rest);
-                            let on_edges = if !edges {
-                                0
-                            } else if forward {
-                                1
-                            } else {
-                                -1
-                            };
-                            for &axis in &axes[r..s] {
-                                moves[axis as usize] = on_edges;
-                            }
-                            both += walk(if forward { vertices[r] } else { vertices[s] }, moves);
+                out.push(1.0 + walk(vertices[r], &all, true) + walk(vertices[r], &all, false));
+                let mut on_edge = 0u32;
+                for s in r + 1..v {
+                    on_edge |= 1 << edge_axes[s - 1];
+                    let (mut ne, mut nr) = (0, 0);
+                    for j in 0..v as u8 {
+                        if on_edge & (1 << j) != 0 {
+                            edges[ne] = j;
+                            ne += 1;
+                        } else {
+                            rest[nr] = j;
+                            nr += 1;
                         }
                     }
-                    out.push(both);
+                    let (edges, rest) = (&edges[..ne], &rest[..nr]);
+                    out.push(
+                        walk(vertices[r], edges, true)
+                            + walk(vertices[r], rest, false)
+                            + walk(vertices[s], edges, false)
+                            + walk(vertices[s], rest, true),
+                    );
                 }
             }
         };
@@ -280,7 +292,7 @@ impl Lattice {
             inside =
                 (0..m).into_par_iter().map(|p| previous[p] && all_neighbours(p, &|q| previous[q as usize])).collect();
         }
-        let free_walk = |_: u32, moves: &[i8]| 0.5f64.powi(moves.iter().filter(|&&mv| mv != 0).count() as i32);
+        let free_walk = |_: u32, axes: &[u8], _: bool| 0.5f64.powi(axes.len() as i32);
         let mut interior = Vec::new();
         block(0, &mut interior, &free_walk);
         // Pixels in contiguous pieces in parallel; within a piece each distinct simplex's block is computed once

@@ -15,7 +15,7 @@ pub mod testing;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
-pub use kernel::{Kernel, Normalization};
+pub use kernel::{Kernel, KernelWorkspace, Normalization};
 pub use lattice::Lattice;
 pub use meanfield::{ClassMatrix, CrfGradients, DenseCrf, MeanFieldTrace, PairwiseTerm};
 pub use real::Real;

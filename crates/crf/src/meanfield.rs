@@ -259,7 +259,9 @@ impl DenseCrf {
                 self.pixels
             )));
         }
-        if let Some(i) = unary.iter().position(|v| !v.is_finite()) {
+        // In parallel, vectorised (no early exit within a block); the position only when something is wrong.
+        let finite = unary.par_chunks(1 << 14).all(|block| block.iter().fold(true, |ok, v| ok & v.is_finite()));
+        if let Some(i) = (!finite).then(|| unary.iter().position(|v| !v.is_finite())).flatten() {
             return Err(CrfError::Invalid(format!("unary of pixel {} label {} is not finite", i / l, i % l)));
         }
         Ok(())
