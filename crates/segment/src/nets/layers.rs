@@ -1,10 +1,14 @@
 //! Layer helpers shared by the networks: convolution constructors, bilinear initialisation of learnable
 //! upsampling (FCN's "deconvolution" layers), cropping, ReLU6.
 
+use burn::backend::ops::FloatTensorOps;
+use burn::backend::tensor::FloatTensor;
+use burn::backend::{backend_extension, Backend, Dispatch, DispatchDevice, Flex};
 use burn::module::Param;
 use burn::nn::conv::{Conv2d, Conv2dConfig, ConvTranspose2d, ConvTranspose2dConfig};
 use burn::nn::{Initializer, PaddingConfig2d};
-use burn::tensor::{Device, Tensor, TensorData};
+use burn::tensor::{DType, Device, Tensor, TensorData};
+use rayon::prelude::*;
 
 /// A k×k convolution with bias, stride 1, padding `pad` on every side.
 pub fn conv(in_ch: usize, out_ch: usize, k: usize, pad: usize, device: &Device) -> Conv2d {
@@ -66,7 +70,69 @@ pub fn crop(t: Tensor<4>, top: usize, left: usize, h: usize, w: usize) -> Tensor
     t.narrow(2, top, h).narrow(3, left, w)
 }
 
-/// min(max(x, 0), 6): EfficientNet-Lite's activation.
+/// min(max(x, 0), 6): EfficientNet-Lite's activation. On the CPU backend without autodiff (inference) it is
+/// [`Relu6Backend::relu6`]; elsewhere burn's `clamp`, whose autodiff records the backward pass.
 pub fn relu6(x: Tensor<4>) -> Tensor<4> {
-    x.clamp(0.0, 6.0)
+    let device = x.device();
+    if device.is_autodiff() || !matches!(device.as_dispatch(), DispatchDevice::Flex(_)) {
+        return x.clamp(0.0, 6.0);
+    }
+    Tensor::from_dispatch(<Dispatch as Relu6Backend>::relu6(x.into_dispatch()))
+}
+
+/// ReLU6 as a backend operation, so that the CPU backend runs it in place, vectorised and on every thread: the
+/// Flex backend's `clamp` is a single-threaded scalar loop, and was a sixth of the light network's time.
+#[backend_extension(Flex)]
+pub trait Relu6Backend: Backend {
+    /// min(max(x, 0), 6); NaN stays NaN, as with `clamp`.
+    fn relu6(x: FloatTensor<Self>) -> FloatTensor<Self>;
+}
+
+impl Relu6Backend for Flex {
+    fn relu6(mut x: FloatTensor<Self>) -> FloatTensor<Self> {
+        let in_place = x.dtype() == DType::F32 && x.is_unique() && x.is_contiguous() && x.layout().start_offset() == 0;
+        if !in_place {
+            return Flex::float_clamp(x, 0.0.into(), 6.0.into());
+        }
+        let n = x.layout().num_elements();
+        x.storage_mut::<f32>()[..n].par_chunks_mut(1 << 14).for_each(|chunk| {
+            for v in chunk {
+                // Two selects (NaN fails both comparisons and stays): vectorises, unlike `f32::clamp`.
+                let low = if *v < 0.0 { 0.0 } else { *v };
+                *v = if low > 6.0 { 6.0 } else { low };
+            }
+        });
+        x
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn values(t: Tensor<4>) -> Vec<f32> {
+        t.into_data().try_to_vec::<f32>().unwrap_or_default()
+    }
+
+    fn same(a: &[f32], b: &[f32]) -> bool {
+        a.len() == b.len() && a.iter().zip(b).all(|(x, y)| x == y || (x.is_nan() && y.is_nan()))
+    }
+
+    #[test]
+    fn relu6_on_the_cpu_backend_equals_clamp_in_place_shared_and_strided() {
+        let device = Device::flex();
+        let mut data: Vec<f32> = (0..2 * 3 * 5 * 7).map(|i| (i as f32 - 50.0) * 0.17).collect();
+        data[3] = f32::NAN;
+        data[4] = 6.0;
+        data[5] = 0.0;
+        let x = Tensor::<4>::from_data(TensorData::new(data.clone(), [2, 3, 5, 7]), &device);
+        let expected = values(x.clone().clamp(0.0, 6.0));
+        assert!(expected.contains(&0.0) && expected.contains(&6.0));
+        // A fresh tensor (changed in place), one still shared with `x`, and a transposed view.
+        assert!(same(&values(relu6(x.clone() * 1.0)), &expected));
+        assert!(same(&values(relu6(x.clone())), &expected));
+        assert!(same(&values(x.clone()), &data), "the shared input is left as it was");
+        let transposed = values(x.clone().clamp(0.0, 6.0).swap_dims(2, 3));
+        assert!(same(&values(relu6(x.swap_dims(2, 3))), &transposed));
+    }
 }
