@@ -100,7 +100,7 @@ impl Kernel {
 
     /// Pixel i's forward message `(K̃ q)_i` into `out`, after [`Kernel::prepare`] with the same `q` (`C`: the
     /// class count when fixed at compile time, else 0; see [`Lattice::slice_point`]).
-    #[inline]
+    #[inline(always)]
     pub fn message<T: Real, const C: usize>(&self, workspace: &KernelWorkspace<T>, q: &[T], i: usize, out: &mut [T]) {
         let filtered = workspace.lattice.filtered(out.len());
         self.lattice.slice_point::<T, C>(&filtered, i, out, q, &self.scaling(false));

@@ -470,7 +470,7 @@ impl Lattice {
     /// lattice values of [`Lattice::splat_blur`] (`input` and `scaling` as given to it). `C` is the value count
     /// when fixed at compile time (0: `filtered`'s, at run time); fixed, the loops unroll and `out` stays in
     /// registers.
-    #[inline]
+    #[inline(always)]
     pub fn slice_point<T: Real, const C: usize>(
         &self,
         filtered: &Filtered<'_, T>,

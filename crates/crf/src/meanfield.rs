@@ -206,9 +206,12 @@ pub struct CrfGradients<T> {
 #[inline]
 fn softmax_row<T: Real>(row: &mut [T]) {
     let max = row.iter().fold(row[0], |m, &v| if v > m { v } else { m });
-    // Separate passes: the exponentials vectorise only without the running sum in the same loop.
-    for v in row.iter_mut() {
-        *v = (*v - max).exp_nonpositive();
+    // Separate passes: the exponentials vectorise only without the running sum in the same loop. In blocks of eight:
+    // over 23 values as one loop the compiler chose four lanes and rebuilt the polynomial's constants per block.
+    for block in row.chunks_mut(8) {
+        for v in block.iter_mut() {
+            *v = (*v - max).exp_nonpositive();
+        }
     }
     let sum = row.iter().fold(T::ZERO, |s, &v| s + v);
     let inv = T::ONE / sum;
