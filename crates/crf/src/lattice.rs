@@ -232,6 +232,11 @@ impl Lattice {
         // one cache line.
         let by_point: Vec<[u32; 2]> =
             (0..m * v).into_par_iter().map(|k| self.neighbours[(k % v) * m + k / v]).collect();
+        // 2^-k for a path of k steps (`powi` with a run-time exponent is a library call per walk).
+        let mut halves = [1f64; MAX_DIM + 2];
+        for k in 1..halves.len() {
+            halves[k] = halves[k - 1] * 0.5;
+        }
         // Weight of the path from `from` that takes one step along each axis of `axes` (ascending: the blur's
         // order), all `n2` steps when `up`, else all `n1`: 2^-steps when every point on it exists, else 0.
         let walk = |from: u32, axes: &[u8], up: bool| -> f64 {
@@ -242,7 +247,7 @@ impl Lattice {
                     return 0.0;
                 }
             }
-            0.5f64.powi(axes.len() as i32)
+            halves[axes.len()]
         };
         // Path weights of one simplex: for each vertex its self weight, for each pair r < s the weight both ways.
         // They depend on the simplex only (its vertices fix its edge axes), and neighbouring pixels mostly share
@@ -292,7 +297,7 @@ impl Lattice {
             inside =
                 (0..m).into_par_iter().map(|p| previous[p] && all_neighbours(p, &|q| previous[q as usize])).collect();
         }
-        let free_walk = |_: u32, axes: &[u8], _: bool| 0.5f64.powi(axes.len() as i32);
+        let free_walk = |_: u32, axes: &[u8], _: bool| halves[axes.len()];
         let mut interior = Vec::new();
         block(0, &mut interior, &free_walk);
         // Pixels in contiguous pieces in parallel; within a piece each distinct simplex's block is computed once
