@@ -254,10 +254,10 @@ impl Lattice {
         // simplices, so they are computed once per distinct simplex. Every path moves one way only: the edge path
         // from r to s takes `n2` steps along the edge axes a_r … a_{s−1}, the other path `n1` steps along the rest;
         // from s to r the same axes the other way round.
+        let all: Vec<u8> = (0..v as u8).collect();
         let block = |i: usize, out: &mut Vec<f64>, walk: &dyn Fn(u32, &[u8], bool) -> f64| {
             let vertices = &self.vertex[i * v..(i + 1) * v];
             let edge_axes = &self.step_axis[i * v..(i + 1) * v];
-            let all: Vec<u8> = (0..v as u8).collect();
             let (mut edges, mut rest) = ([0u8; MAX_DIM + 1], [0u8; MAX_DIM + 1]);
             for r in 0..v {
                 // r to itself: stay, or a full cycle either way.

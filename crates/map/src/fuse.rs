@@ -44,16 +44,8 @@ impl SemanticCloud {
         let stride = stride.max(1) as usize;
         // Pixel-major probabilities: a point copies one contiguous row instead of gathering one value from each
         // of the class planes (23 cache misses per point at 640×480).
-        let (pw, ph) = (probabilities.width() as usize, probabilities.height() as usize);
-        let planes = probabilities.data();
-        let mut rows = vec![0f32; planes.len()];
-        rows.par_chunks_mut(classes.max(1) * pw).enumerate().for_each(|(py, row)| {
-            for (c, plane) in planes.chunks_exact(pw * ph).enumerate() {
-                for (px, &v) in plane[py * pw..(py + 1) * pw].iter().enumerate() {
-                    row[px * classes + c] = v;
-                }
-            }
-        });
+        let pw = probabilities.width() as usize;
+        let rows = matfusion_crf::planar_to_interleaved(probabilities.data(), classes);
         // Image rows in parallel, concatenated in order.
         let parts: Vec<SemanticCloud> = (0..h as usize)
             .into_par_iter()
