@@ -188,7 +188,7 @@ pub fn run(
         });
         let mapper = scope.spawn(move || map_keyframes(map, map_rx));
 
-        for (index, frame, read_s) in frame_rx {
+        'frames: for (index, frame, read_s) in frame_rx {
             // Dropped frames never reach this loop, so every index up to this one has been handled.
             handled = index + 1;
             read_seconds.push(read_s);
@@ -209,19 +209,20 @@ pub fn run(
                 }
             };
             tracking_seconds.push(outcome.seconds);
-            if outcome.keyframe {
-                if let Some(kf) = slam.keyframes().last() {
-                    let job = KeyframeJob {
-                        id: kf.id,
-                        frame: kf.frame.clone(),
-                        world_from_camera: slam.keyframe_pose(kf.id),
-                    };
-                    keyframe_slot.insert(kf.id, keyframes.len());
-                    keyframes.push(KeyframeRecord { index, timestamp, prediction: None });
-                    // Blocking: keyframes are never dropped (real-time mode drops incoming frames instead).
-                    if job_tx.send(job).is_err() {
-                        break;
-                    }
+            // Every keyframe made at this frame: usually the frame itself, sometimes also the frame before it
+            // (promoted when this one could not be tracked against the reference).
+            for kf in &slam.keyframes()[keyframes.len()..] {
+                let job =
+                    KeyframeJob { id: kf.id, frame: kf.frame.clone(), world_from_camera: slam.keyframe_pose(kf.id) };
+                keyframe_slot.insert(kf.id, keyframes.len());
+                keyframes.push(KeyframeRecord {
+                    index: kf.frame.index,
+                    timestamp: kf.frame.timestamp,
+                    prediction: None,
+                });
+                // Blocking: keyframes are never dropped (real-time mode drops incoming frames instead).
+                if job_tx.send(job).is_err() {
+                    break 'frames;
                 }
             }
             if outcome.loop_closures > 0 && map_tx.send(MapperMessage::Corrections(all_poses(&slam))).is_err() {

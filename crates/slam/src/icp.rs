@@ -56,6 +56,11 @@ pub struct IcpResult {
     pub reference_from_current: Pose,
     /// Correspondences at the finest level, as a fraction of the current frame's valid points.
     pub overlap: f32,
+    /// Fraction of the current frame's valid points (finest level) that land on valid, unoccluded depth of the
+    /// reference: how much of the view the reference sees, whatever the normals. (`overlap` also needs both normals
+    /// and their agreement, which noisy depth denies to many points of a view the reference sees whole: with it a
+    /// camera held still over a keyframe of fr1/rpy measured 0.45.)
+    pub visible: f32,
     /// Root-mean-square point-to-plane residual of the correspondences at the finest level, metres.
     pub rmse_m: f32,
     /// Number of correspondences at the finest level.
@@ -74,11 +79,19 @@ struct Normal {
     geometric_h: [f64; 21],
     squared_residual: f64,
     correspondences: usize,
+    /// Points that land on valid, unoccluded reference depth.
+    visible: usize,
 }
 
 impl Normal {
-    const ZERO: Normal =
-        Normal { h: [0.0; 21], b: [0.0; 6], geometric_h: [0.0; 21], squared_residual: 0.0, correspondences: 0 };
+    const ZERO: Normal = Normal {
+        h: [0.0; 21],
+        b: [0.0; 6],
+        geometric_h: [0.0; 21],
+        squared_residual: 0.0,
+        correspondences: 0,
+        visible: 0,
+    };
 
     #[inline]
     fn add(h: &mut [f64; 21], j: &[f32; 6], w: f32) {
@@ -111,6 +124,7 @@ impl Normal {
         }
         self.squared_residual += o.squared_residual;
         self.correspondences += o.correspondences;
+        self.visible += o.visible;
         self
     }
 
@@ -207,6 +221,7 @@ fn linearise(reference: &Level, current: &Level, pose: &Pose, p: &LevelParams) -
                     let k = vr * reference.width + ur;
                     let r = reference.points[k];
                     let occluded = r.z > 0.0 && (q.z - r.z).abs() > p.max_distance;
+                    acc.visible += (r.z > 0.0 && !occluded) as usize;
                     let n = reference.normals[k];
                     let nc = current.normals[i];
                     if r.z > 0.0
@@ -301,12 +316,14 @@ pub fn align(reference: &FramePyramid, current: &FramePyramid, initial: &Pose, c
     let stride = config.finest_stride.max(1);
     let valid = (current.levels.first().map_or(0, Level::valid_points) / (stride * stride)).max(1);
     let overlap = finest.correspondences as f32 / valid as f32;
+    let visible = finest.visible as f32 / valid as f32;
     let rmse_m = (finest.squared_residual / finest.correspondences.max(1) as f64).sqrt() as f32;
     let hessian = Normal::matrix(&finest.geometric_h);
     let success = solvable && overlap >= config.min_overlap && hessian.cholesky().is_some();
     IcpResult {
         reference_from_current: pose,
         overlap,
+        visible,
         rmse_m,
         correspondences: finest.correspondences,
         hessian,

@@ -18,13 +18,38 @@ pub struct KeyframeConfig {
     pub max_translation_m: f64,
     /// … or turned this far, degrees.
     pub max_rotation_deg: f64,
-    /// … or once fewer than this fraction of the frame's points overlap the keyframe.
+    /// … or once the keyframe sees less than this fraction of the frame ([`crate::icp::IcpResult::visible`]).
     pub min_overlap: f32,
+    /// … or once the dense alignment's correspondences ([`crate::icp::IcpResult::overlap`]) fall below this
+    /// fraction: tracking against a keyframe fails at `IcpConfig::min_overlap`, and a new keyframe must come first.
+    pub min_correspondences: f32,
+    /// Before a new keyframe is made, an existing one whose pose is within this fraction of the thresholds above
+    /// (both translation and rotation) is tried as the new tracking reference; 0 turns reuse off. A camera that
+    /// sweeps back and forth over the same views (a robot's pan, TUM fr1/rpy) then revisits its keyframes instead
+    /// of piling up new ones of the same views, each of which would be segmented, fused and searched for loops.
+    pub reuse_within: f64,
+    /// A reused keyframe's dense alignment must overlap at least this fraction (above `min_overlap`, so that the
+    /// next frames do not fall straight back to the keyframe decision) …
+    pub reuse_min_overlap: f32,
+    /// … and land within this distance of the pose the tracking chain predicts, metres (the drift between the two
+    /// keyframes; a larger gap is a loop for loop closure to correct, not a reference switch) …
+    pub reuse_gate_m: f64,
+    /// … and this angle, degrees.
+    pub reuse_gate_deg: f64,
 }
 
 impl Default for KeyframeConfig {
     fn default() -> Self {
-        KeyframeConfig { max_translation_m: 0.15, max_rotation_deg: 12.0, min_overlap: 0.55 }
+        KeyframeConfig {
+            max_translation_m: 0.15,
+            max_rotation_deg: 10.0,
+            min_overlap: 0.55,
+            min_correspondences: 0.4,
+            reuse_within: 0.5,
+            reuse_min_overlap: 0.7,
+            reuse_gate_m: 0.015,
+            reuse_gate_deg: 1.0,
+        }
     }
 }
 

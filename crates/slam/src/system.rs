@@ -252,6 +252,10 @@ pub struct SlamStats {
     pub optimisations: usize,
     /// Frames whose initial pose came from RANSAC on features (the rest used the constant-velocity prediction).
     pub ransac_initialised: usize,
+    /// Keyframe decisions that switched to an existing keyframe instead of making a new one.
+    pub keyframes_reused: usize,
+    /// Frames made keyframes after the fact because the frame after them could not be tracked against the reference.
+    pub keyframes_promoted: usize,
 }
 
 /// Motion credited to a reinitialisation after long loss, in the units of [`Keyframe::motion`].
@@ -289,7 +293,18 @@ pub struct Slam {
     /// `previous_from_current` of the last tracked step, for the constant-velocity prediction.
     velocity: Pose,
     lost_since: usize,
+    /// The last tracked frame that did not become a keyframe, with its reference, pose and alignment: promoted to
+    /// a keyframe when the next frame cannot be tracked against the reference (see [`Slam::track`]).
+    previous: Option<Tracked>,
     stats: SlamStats,
+}
+
+/// A tracked frame kept for promotion to a keyframe.
+struct Tracked {
+    prepared: Prepared,
+    reference: usize,
+    reference_from_camera: Pose,
+    icp: IcpResult,
 }
 
 impl Slam {
@@ -324,6 +339,7 @@ impl Slam {
             last_keyframe_from_camera: Pose::identity(),
             velocity: Pose::identity(),
             lost_since: 0,
+            previous: None,
             stats: SlamStats::default(),
         })
     }
@@ -447,8 +463,17 @@ impl Slam {
             return Ok(self.finish_outcome(outcome, start, true));
         };
 
+        let mut promoted = None;
+        let mut result = if tracking { self.track_against(reference, &prepared) } else { None };
+        if tracking && result.is_none() {
+            promoted = self.promote_previous()?;
+            result = promoted.and_then(|(id, _)| self.track_against(id, &prepared));
+        }
+        if let Some((id, parent)) = promoted {
+            outcome.loop_closures += self.close_loops(id, parent)?;
+        }
         let result = if tracking {
-            self.track_against(reference, &prepared)
+            result
         } else {
             self.relocalise(&prepared).inspect(|_| {
                 outcome.relocalised = true;
@@ -458,6 +483,7 @@ impl Slam {
 
         let Some((reference, keyframe_from_camera, icp)) = result else {
             self.state = TrackingState::Lost;
+            self.previous = None;
             self.stats.lost_frames += 1;
             self.lost_since += 1;
             if self.lost_since >= self.config.tracking.reinitialise_after_lost {
@@ -482,8 +508,15 @@ impl Slam {
         let kf = &self.config.keyframes;
         let moved = keyframe_from_camera.translation.vector.norm() > kf.max_translation_m
             || rotation_angle(&keyframe_from_camera).to_degrees() > kf.max_rotation_deg
-            || icp.overlap < kf.min_overlap
+            || icp.visible < kf.min_overlap
+            || icp.overlap < kf.min_correspondences
             || outcome.relocalised;
+        if moved && !outcome.relocalised && self.reuse_keyframe(reference, &keyframe_from_camera, &icp, &prepared)? {
+            let reference_from_camera = self.last_keyframe_from_camera;
+            self.previous =
+                Some(Tracked { prepared, reference: self.reference.unwrap_or(reference), reference_from_camera, icp });
+            return Ok(self.finish_outcome(outcome, start, false));
+        }
         if moved {
             let world_from_camera = self.graph.nodes[reference] * keyframe_from_camera;
             let motion = self.keyframes[reference].motion + motion_of(&keyframe_from_camera);
@@ -501,10 +534,70 @@ impl Slam {
                 frame.keyframe = id;
                 frame.keyframe_from_camera = Pose::identity();
             }
-            outcome.loop_closures = self.close_loops(id, reference)?;
+            outcome.loop_closures += self.close_loops(id, reference)?;
             return Ok(self.finish_outcome(outcome, start, true));
         }
+        self.previous = Some(Tracked { prepared, reference, reference_from_camera: keyframe_from_camera, icp });
         Ok(self.finish_outcome(outcome, start, false))
+    }
+
+    /// Switches tracking to an existing keyframe near the frame instead of making a new one, when one aligns densely
+    /// with enough overlap and where the tracking chain puts it (see [`KeyframeConfig::reuse_within`]). The frame's
+    /// two alignments join the old and the new reference in the pose graph. Returns whether it switched.
+    fn reuse_keyframe(
+        &mut self,
+        reference: usize,
+        reference_from_camera: &Pose,
+        icp: &IcpResult,
+        prepared: &Prepared,
+    ) -> Result<bool, SlamError> {
+        let config = self.config.keyframes.clone();
+        if config.reuse_within <= 0.0 {
+            return Ok(false);
+        }
+        let world_from_camera = self.graph.nodes[reference] * reference_from_camera;
+        // The nearest keyframe in units of the keyframe thresholds, if within `reuse_within` of both.
+        let nearest = (0..self.keyframes.len())
+            .filter(|&k| k != reference)
+            .filter_map(|k| {
+                let relative = self.graph.nodes[k].inverse() * world_from_camera;
+                let t = relative.translation.vector.norm() / config.max_translation_m;
+                let r = rotation_angle(&relative).to_degrees() / config.max_rotation_deg;
+                (t <= config.reuse_within && r <= config.reuse_within).then_some((k, relative, t + r))
+            })
+            .min_by(|a, b| a.2.total_cmp(&b.2));
+        let Some((candidate, predicted, _)) = nearest else {
+            return Ok(false);
+        };
+        let pyramid = self.pyramids.get(&self.keyframes[candidate], &self.config.pyramid);
+        let aligned = align(&pyramid, &prepared.pyramid, &predicted, &self.config.icp);
+        let correction = predicted.inverse() * aligned.reference_from_current;
+        if !aligned.success
+            || aligned.visible < config.reuse_min_overlap
+            || correction.translation.vector.norm() > config.reuse_gate_m
+            || rotation_angle(&correction).to_degrees() > config.reuse_gate_deg
+        {
+            return Ok(false);
+        }
+        // reference_from_candidate through the frame; the weaker of the two alignments bounds its certainty.
+        let measurement = reference_from_camera * aligned.reference_from_current.inverse();
+        let (a, b) = (self.information(icp), self.information(&aligned));
+        let information = if a.trace() < b.trace() { a } else { b };
+        self.graph.add_edge(Edge {
+            from: reference,
+            to: candidate,
+            measurement,
+            information,
+            huber: Some(self.config.loops.huber),
+        })?;
+        self.reference = Some(candidate);
+        self.last_keyframe_from_camera = aligned.reference_from_current;
+        if let Some(frame) = self.frames.last_mut() {
+            frame.keyframe = candidate;
+            frame.keyframe_from_camera = aligned.reference_from_current;
+        }
+        self.stats.keyframes_reused += 1;
+        Ok(true)
     }
 
     fn finish_outcome(&self, mut outcome: FrameOutcome, start: Instant, keyframe: bool) -> FrameOutcome {
@@ -540,6 +633,7 @@ impl Slam {
         self.reference = Some(id);
         self.state = TrackingState::Tracking;
         self.last_keyframe_from_camera = Pose::identity();
+        self.previous = None;
         self.stats.keyframes += 1;
         if self.vocabulary.is_none() && self.keyframes.len() >= self.config.place.train_after_keyframes {
             let documents: Vec<_> = self.keyframes.iter().map(|k| k.features.descriptors.clone()).collect();
@@ -644,6 +738,34 @@ impl Slam {
             self.stats.ransac_initialised += 1;
         }
         best.map(|icp| (reference, icp.reference_from_current, icp))
+    }
+
+    /// Makes the last tracked frame a keyframe after the fact; returns its id and its reference. Used when a frame
+    /// cannot be tracked against the reference (a fast turn away from it): the frame is then tracked against the one
+    /// before it, a one-frame baseline, instead of being lost. The promoted keyframe joins the graph like any other
+    /// (odometry edge, loop search).
+    fn promote_previous(&mut self) -> Result<Option<(usize, usize)>, SlamError> {
+        let Some(Tracked { prepared, reference, reference_from_camera, icp }) = self.previous.take() else {
+            return Ok(None);
+        };
+        let world_from_camera = self.graph.nodes[reference] * reference_from_camera;
+        let motion = self.keyframes[reference].motion + motion_of(&reference_from_camera);
+        let id = self.add_keyframe(prepared, world_from_camera, motion);
+        let information = self.information(&icp);
+        self.graph.add_edge(Edge {
+            from: reference,
+            to: id,
+            measurement: reference_from_camera,
+            information,
+            huber: None,
+        })?;
+        if let Some(frame) = self.frames.last_mut() {
+            // That frame's record: it is its own reference now.
+            frame.keyframe = id;
+            frame.keyframe_from_camera = Pose::identity();
+        }
+        self.stats.keyframes_promoted += 1;
+        Ok(Some((id, reference)))
     }
 
     /// Tries the keyframes that look most like the frame, by appearance when a vocabulary exists.

@@ -11,8 +11,8 @@ fn open() -> Option<Box<dyn Dataset>> {
     Some(open_dataset(&dir, &DatasetConfig::default()).expect("the shared TUM folder opens"))
 }
 
-/// Measured 1.92 cm with the defaults (Open3D's colour odometry: 6.4 cm on the same frames; a camera that never
-/// moves: 5.0 cm). The bound leaves room for platform differences, not for a regression to odometry-level drift.
+/// Measured 2.20 cm with the defaults (1.92 cm with the keyframe of every 2.5th frame before keyframe reuse and
+/// visibility overlap; Open3D's colour odometry: 6.4 cm on the same frames; a camera that never moves: 5.0 cm). The bound leaves room for platform differences, not for a regression to odometry-level drift.
 const ATE_BOUND_M: f64 = 0.028;
 
 #[test]
@@ -24,8 +24,59 @@ fn fr1_rpy_head_is_tracked_within_the_ate_bound() {
     assert_eq!(report.trajectory.len(), 240, "every frame tracked: {:?}", report.stats);
     assert_eq!(report.stats.lost_frames, 0);
     assert!(report.stats.loop_closures > 0, "fr1/rpy revisits its views: {:?}", report.stats);
+    // The sweeps revisit their views: keyframes are reused, not piled up (94 for 240 frames before reuse).
+    assert!(report.stats.keyframes_reused > 0 && report.stats.keyframes < 60, "{:?}", report.stats);
     let ate = common::ate_m(&ground_truth, &report.trajectory);
     assert!(ate < ATE_BOUND_M, "ATE {ate:.4} m ≥ {ATE_BOUND_M} m ({:?})", report.stats);
+}
+
+/// Frames 0–59 forward, then the same frames backward: on the way back the camera passes every view of the way
+/// out, so the tracker must switch to those keyframes instead of making new ones. Without reuse the way back makes
+/// as many keyframes as the way out.
+#[test]
+fn a_camera_sweeping_back_reuses_its_keyframes() {
+    let Some(dataset) = open() else { return };
+    let order: Vec<usize> = (0..60).chain((0..60).rev()).collect();
+    let read = |k: usize| -> Result<RgbdFrame, matfusion_core::Error> {
+        let mut frame = dataset.frame(order[k])?;
+        frame.index = k;
+        frame.timestamp = k as f64 / 30.0;
+        Ok(frame)
+    };
+    let run = |config: SlamConfig| {
+        let mut slam = Slam::new(config, dataset.header().camera).unwrap();
+        let mut keyframe_at = Vec::new();
+        let report = run_sequence(&mut slam, order.len(), read, |o| keyframe_at.push(o.keyframe)).unwrap();
+        let back = keyframe_at[60..].iter().filter(|&&k| k).count();
+        (report.stats, back)
+    };
+    let (reusing, back) = run(SlamConfig::default());
+    let mut without = SlamConfig::default();
+    without.keyframes.reuse_within = 0.0;
+    let (not_reusing, back_without) = run(without);
+    assert_eq!(reusing.lost_frames, 0, "{reusing:?}");
+    assert!(reusing.keyframes_reused > 0, "{reusing:?}");
+    assert!(
+        back * 2 <= back_without,
+        "keyframes on the way back: {back} reusing, {back_without} not ({not_reusing:?})"
+    );
+}
+
+/// With motion and overlap thresholds that never ask for a keyframe, the view turns away from the first keyframe
+/// until alignment against it fails; the frame before is then promoted to a keyframe and tracking goes on.
+#[test]
+fn an_untrackable_frame_promotes_the_one_before_it_instead_of_being_lost() {
+    let Some(dataset) = open() else { return };
+    let mut config = SlamConfig::default();
+    config.keyframes.max_translation_m = 10.0;
+    config.keyframes.max_rotation_deg = 180.0;
+    config.keyframes.min_overlap = 0.0;
+    config.keyframes.min_correspondences = 0.0;
+    let mut slam = Slam::new(config, dataset.header().camera).unwrap();
+    let report = run_sequence(&mut slam, 120, |i| dataset.frame(i), |_| {}).unwrap();
+    assert!(report.stats.keyframes_promoted > 0, "{:?}", report.stats);
+    assert_eq!(report.stats.lost_frames, 0, "{:?}", report.stats);
+    assert_eq!(report.stats.keyframes, report.stats.keyframes_promoted + 1, "{:?}", report.stats);
 }
 
 /// Frames 100–104 lose their depth, 105–109 are black with a flat wall as depth (nothing to align to): tracking

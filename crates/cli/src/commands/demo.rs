@@ -42,16 +42,12 @@ pub fn run(args: &Args) -> Result<()> {
     let bar = progress_bar(args.frames, "rendering");
     write_tum_folder(&sequence, &dataset, |_| bar.inc(1))?;
     bar.finish_and_clear();
-    // Synthetic frames at 640×480 overlap less densely than real ones (few depth edges); this keyframe threshold
-    // is the one measured to keep keyframes sparse there (see README).
-    let pipeline_config = out.join("pipeline.toml");
-    std::fs::write(&pipeline_config, "[slam.keyframes]\nmin_overlap = 0.3\n")?;
     let run_dir = out.join("run");
     println!("# matfusion run on a synthetic office (seed {DEMO_SEED}, {} frames)", args.frames);
     run::run(&run::Args {
         input: super::DatasetArgs::folder(dataset.clone()),
         out: run_dir.clone(),
-        config: Some(pipeline_config),
+        config: None,
         realtime: false,
         segmenter: LabelSource::Network,
         model: args.model.clone(),
