@@ -74,7 +74,9 @@ pub struct IcpResult {
 /// Normal equations accumulated over pixels.
 #[derive(Clone, Copy)]
 struct Normal {
-    h: [f64; 21],
+    /// `Jᵀ W J` of the photometric residuals (upper triangle); the system's matrix is this plus `geometric_h`, kept
+    /// apart because the geometric part alone is the edge information (each residual is accumulated once).
+    photometric_h: [f64; 21],
     b: [f64; 6],
     geometric_h: [f64; 21],
     squared_residual: f64,
@@ -85,7 +87,7 @@ struct Normal {
 
 impl Normal {
     const ZERO: Normal = Normal {
-        h: [0.0; 21],
+        photometric_h: [0.0; 21],
         b: [0.0; 6],
         geometric_h: [0.0; 21],
         squared_residual: 0.0,
@@ -105,15 +107,16 @@ impl Normal {
         }
     }
 
-    fn push(&mut self, j: &[f32; 6], e: f32, w: f32) {
-        Self::add(&mut self.h, j, w);
+    /// Adds one residual `e` with Jacobian row `j` and weight `w`, to the geometric or the photometric matrix.
+    fn push(&mut self, j: &[f32; 6], e: f32, w: f32, geometric: bool) {
+        Self::add(if geometric { &mut self.geometric_h } else { &mut self.photometric_h }, j, w);
         for (b, &jr) in self.b.iter_mut().zip(j) {
             *b += (w * jr * e) as f64;
         }
     }
 
     fn merge(mut self, o: Normal) -> Normal {
-        for (a, b) in self.h.iter_mut().zip(o.h) {
+        for (a, b) in self.photometric_h.iter_mut().zip(o.photometric_h) {
             *a += b;
         }
         for (a, b) in self.geometric_h.iter_mut().zip(o.geometric_h) {
@@ -235,8 +238,7 @@ fn linearise(reference: &Level, current: &Level, pose: &Pose, p: &LevelParams) -
                             let e = n.dot(&diff);
                             let j = row(&n, &q);
                             let w = huber(e, p.huber);
-                            acc.push(&j, e, w);
-                            Normal::add(&mut acc.geometric_h, &j, w);
+                            acc.push(&j, e, w, true);
                             acc.squared_residual += (e * e) as f64;
                             acc.correspondences += 1;
                         }
@@ -249,7 +251,7 @@ fn linearise(reference: &Level, current: &Level, pose: &Pose, p: &LevelParams) -
                             let (dx, dy) = (gx * cam.fx * inv_z, gy * cam.fy * inv_z);
                             let d = Vector3::new(dx, dy, -(dx * q.x + dy * q.y) * inv_z) * lambda;
                             let w = huber(e, p.huber);
-                            acc.push(&row(&d, &q), e, w);
+                            acc.push(&row(&d, &q), e, w, false);
                         }
                     }
                 }
@@ -265,7 +267,7 @@ fn gauss_newton_step(normal: &Normal) -> Option<Vector6<f64>> {
     if normal.correspondences < 6 {
         return None;
     }
-    let mut h = Normal::matrix(&normal.h);
+    let mut h = Normal::matrix(&normal.geometric_h) + Normal::matrix(&normal.photometric_h);
     let ridge = 1e-6 * h.trace().max(f64::MIN_POSITIVE) / 6.0;
     for i in 0..6 {
         h[(i, i)] += ridge;
