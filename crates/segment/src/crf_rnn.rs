@@ -18,7 +18,9 @@ use burn::backend::{backend_extension, Autodiff, Backend, Dispatch, Flex, Tensor
 use burn::module::{Module, Param};
 use burn::tensor::{DType, Device, Shape, Tensor, TensorData};
 
-use crate::crf_rnn_host::{backward_host, forward_host, BatchShape, CrfRnnConfig, HostForward, HostGradients};
+use crate::crf_rnn_host::{
+    backward_host, forward_host, marginals_host, BatchShape, CrfRnnConfig, HostForward, HostGradients,
+};
 use crate::SegmentError;
 
 /// The CRF-RNN operation: `Q = CRF-RNN(logits; W, μ | image)`.
@@ -87,38 +89,86 @@ enum Saved {
 }
 
 /// Forward on host memory; returns the output tensor and, when asked, the saved trace.
-fn run<B: Backend>(
-    logits: FloatTensor<B>,
-    weights: FloatTensor<B>,
-    compatibility: FloatTensor<B>,
-    image: FloatTensor<B>,
-    config: &CrfRnnConfig,
-) -> (FloatTensor<B>, Saved) {
-    let (logits, weights, compatibility, image) =
-        (to_host::<B>(logits), to_host::<B>(weights), to_host::<B>(compatibility), to_host::<B>(image));
-    let shape = batch_shape(&logits.shape);
-    let as_f64 = |h: &Host<B>| match &h.values {
-        HostValues::F64(v) => v.clone(),
-        HostValues::F32(v) => v.iter().map(|&x| x as f64).collect(),
-    };
-    let as_f32 = |h: &Host<B>| match &h.values {
-        HostValues::F32(v) => v.clone(),
-        HostValues::F64(v) => v.iter().map(|&x| x as f32).collect(),
-    };
-    // `crf_rnn` checked shapes, parameters and finiteness, so the host forward cannot refuse its input (invariant).
-    let failed = |e: SegmentError| -> ! { panic!("CRF-RNN forward on validated input: {e}") };
-    match logits.values {
-        HostValues::F64(ref l) => {
-            let (q, saved) =
-                forward_host(l, &as_f64(&weights), &as_f64(&compatibility), &as_f64(&image), shape, config)
-                    .unwrap_or_else(|e| failed(e));
-            (from_host::<B, f64>(q, logits.shape.clone(), logits.dtype, &logits.device), Saved::F64(saved))
+/// The layer's inputs on the host, in either element type.
+struct HostInputs<B: Backend> {
+    logits: Host<B>,
+    weights: Host<B>,
+    compatibility: Host<B>,
+    image: Host<B>,
+    shape: BatchShape,
+}
+
+impl<B: Backend> HostInputs<B> {
+    fn new(
+        logits: FloatTensor<B>,
+        weights: FloatTensor<B>,
+        compatibility: FloatTensor<B>,
+        image: FloatTensor<B>,
+    ) -> Self {
+        let logits = to_host::<B>(logits);
+        let shape = batch_shape(&logits.shape);
+        HostInputs {
+            logits,
+            weights: to_host::<B>(weights),
+            compatibility: to_host::<B>(compatibility),
+            image: to_host::<B>(image),
+            shape,
         }
-        HostValues::F32(ref l) => {
-            let (q, saved) =
-                forward_host(l, &as_f32(&weights), &as_f32(&compatibility), &as_f32(&image), shape, config)
-                    .unwrap_or_else(|e| failed(e));
-            (from_host::<B, f32>(q, logits.shape.clone(), logits.dtype, &logits.device), Saved::F32(saved))
+    }
+
+    /// The parameters and the image in the logits' element type.
+    fn f64(&self) -> [Vec<f64>; 3] {
+        let convert = |h: &Host<B>| match &h.values {
+            HostValues::F64(v) => v.clone(),
+            HostValues::F32(v) => v.iter().map(|&x| x as f64).collect(),
+        };
+        [convert(&self.weights), convert(&self.compatibility), convert(&self.image)]
+    }
+
+    fn f32(&self) -> [Vec<f32>; 3] {
+        let convert = |h: &Host<B>| match &h.values {
+            HostValues::F32(v) => v.clone(),
+            HostValues::F64(v) => v.iter().map(|&x| x as f32).collect(),
+        };
+        [convert(&self.weights), convert(&self.compatibility), convert(&self.image)]
+    }
+
+    fn output<T: burn::tensor::Element>(&self, q: Vec<T>) -> FloatTensor<B> {
+        from_host::<B, T>(q, self.logits.shape.clone(), self.logits.dtype, &self.logits.device)
+    }
+}
+
+/// `crf_rnn` checked shapes, parameters and finiteness, so the host layer cannot refuse its input (invariant).
+fn failed(e: SegmentError) -> ! {
+    panic!("CRF-RNN forward on validated input: {e}")
+}
+
+/// The layer forward on the host, with the state for the backward pass.
+fn run<B: Backend>(inputs: HostInputs<B>, config: &CrfRnnConfig) -> (FloatTensor<B>, Saved) {
+    match &inputs.logits.values {
+        HostValues::F64(l) => {
+            let [w, c, i] = inputs.f64();
+            let (q, saved) = forward_host(l, &w, &c, &i, inputs.shape, config).unwrap_or_else(|e| failed(e));
+            (inputs.output(q), Saved::F64(saved))
+        }
+        HostValues::F32(l) => {
+            let [w, c, i] = inputs.f32();
+            let (q, saved) = forward_host(l, &w, &c, &i, inputs.shape, config).unwrap_or_else(|e| failed(e));
+            (inputs.output(q), Saved::F32(saved))
+        }
+    }
+}
+
+/// The layer forward on the host for inference: no state, two marginals in memory instead of T + 1.
+fn run_inference<B: Backend>(inputs: HostInputs<B>, config: &CrfRnnConfig) -> FloatTensor<B> {
+    match &inputs.logits.values {
+        HostValues::F64(l) => {
+            let [w, c, i] = inputs.f64();
+            inputs.output(marginals_host(l, &w, &c, &i, inputs.shape, config).unwrap_or_else(|e| failed(e)))
+        }
+        HostValues::F32(l) => {
+            let [w, c, i] = inputs.f32();
+            inputs.output(marginals_host(l, &w, &c, &i, inputs.shape, config).unwrap_or_else(|e| failed(e)))
         }
     }
 }
@@ -131,7 +181,7 @@ impl CrfRnnBackend for Flex {
         image: FloatTensor<Self>,
         config: CrfRnnConfig,
     ) -> FloatTensor<Self> {
-        run::<Self>(logits, weights, compatibility, image, &config).0
+        run_inference::<Self>(HostInputs::new(logits, weights, compatibility, image), &config)
     }
 }
 
@@ -201,7 +251,7 @@ impl<B: CrfRnnBackend, C: CheckpointStrategy> CrfRnnBackend for Autodiff<B, C> {
         {
             OpsKind::Tracked(prep) => {
                 let state_shapes = (logits.shape(), weights.shape(), compatibility.shape(), logits.dtype());
-                let (out, saved) = run::<B>(logits, weights, compatibility, image, &config);
+                let (out, saved) = run::<B>(HostInputs::new(logits, weights, compatibility, image), &config);
                 let state = CrfRnnState {
                     saved: Arc::new(saved),
                     logits_shape: state_shapes.0,

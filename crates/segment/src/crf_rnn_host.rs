@@ -88,6 +88,48 @@ pub fn forward_host<T: Real>(
     shape: BatchShape,
     config: &CrfRnnConfig,
 ) -> Result<(Vec<T>, HostForward<T>), SegmentError> {
+    let l = shape.classes;
+    let mut out = Vec::with_capacity(logits.len());
+    let (mut crfs, mut traces) = (Vec::with_capacity(shape.batch), Vec::with_capacity(shape.batch));
+    for b in 0..shape.batch {
+        let (crf, unary) = batch_crf(logits, weights, compatibility, image, shape, config, b)?;
+        let trace = crf.forward(&unary, config.iterations)?;
+        out.extend(interleaved_to_planar(trace.last(), l));
+        crfs.push(crf);
+        traces.push(trace);
+    }
+    Ok((out, HostForward { shape, crfs, traces }))
+}
+
+/// [`forward_host`] without the state for a backward pass (inference): only the last two marginals are kept, not
+/// all `iterations + 1` of them (42 MB at 320×240 and T = 5).
+pub fn marginals_host<T: Real>(
+    logits: &[T],
+    weights: &[T],
+    compatibility: &[T],
+    image: &[T],
+    shape: BatchShape,
+    config: &CrfRnnConfig,
+) -> Result<Vec<T>, SegmentError> {
+    let mut out = Vec::with_capacity(logits.len());
+    for b in 0..shape.batch {
+        let (crf, unary) = batch_crf(logits, weights, compatibility, image, shape, config, b)?;
+        out.extend(interleaved_to_planar(&crf.marginals(&unary, config.iterations)?, shape.classes));
+    }
+    Ok(out)
+}
+
+/// The CRF of batch item `b` (its image's kernels, the layer's matrices) and its pixel-major energies `−logits`,
+/// after checking the sizes.
+fn batch_crf<T: Real>(
+    logits: &[T],
+    weights: &[T],
+    compatibility: &[T],
+    image: &[T],
+    shape: BatchShape,
+    config: &CrfRnnConfig,
+    b: usize,
+) -> Result<(DenseCrf, Vec<T>), SegmentError> {
     let (l, n) = (shape.classes, shape.pixels());
     let check = |what: &str, got: usize, want: usize| {
         if got == want {
@@ -102,24 +144,14 @@ pub fn forward_host<T: Real>(
     check("image", image.len(), shape.batch * 3 * n)?;
     let to_f64 = |v: &[T]| v.iter().map(|x| x.to_f64()).collect::<Vec<f64>>();
     let weight = |k: usize| ClassMatrix::new(l, to_f64(&weights[k * l * l..(k + 1) * l * l]));
-    let mut out = Vec::with_capacity(logits.len());
-    let mut crfs = Vec::with_capacity(shape.batch);
-    let mut traces = Vec::with_capacity(shape.batch);
-    for b in 0..shape.batch {
-        let [smooth, appearance] = config.crf.kernels(&rgb_bytes(image, &shape, b), shape.width, shape.height, None)?;
-        let terms = vec![
-            PairwiseTerm { kernel: smooth, weight: weight(0)? },
-            PairwiseTerm { kernel: appearance, weight: weight(1)? },
-        ];
-        let crf = DenseCrf::new(l, terms, ClassMatrix::new(l, to_f64(compatibility))?)?;
-        let unary: Vec<T> =
-            planar_to_interleaved(&logits[b * l * n..(b + 1) * l * n], l).into_iter().map(|v| -v).collect();
-        let trace = crf.forward(&unary, config.iterations)?;
-        out.extend(interleaved_to_planar(trace.last(), l));
-        crfs.push(crf);
-        traces.push(trace);
-    }
-    Ok((out, HostForward { shape, crfs, traces }))
+    let [smooth, appearance] = config.crf.kernels(&rgb_bytes(image, &shape, b), shape.width, shape.height, None)?;
+    let terms = vec![
+        PairwiseTerm { kernel: smooth, weight: weight(0)? },
+        PairwiseTerm { kernel: appearance, weight: weight(1)? },
+    ];
+    let crf = DenseCrf::new(l, terms, ClassMatrix::new(l, to_f64(compatibility))?)?;
+    let unary = planar_to_interleaved(&logits[b * l * n..(b + 1) * l * n], l).into_iter().map(|v| -v).collect();
+    Ok((crf, unary))
 }
 
 /// The backward pass for `grad_q` (∂L/∂Q, [B, L, H, W]).

@@ -89,6 +89,8 @@ fn print_report(report: &RunReport) {
     println!("keyframes: {}", s.keyframes);
     println!("loop_closures: {}", s.loop_closures);
     println!("local_edges: {}", s.local_edges);
+    println!("keyframes_reused: {}", s.keyframes_reused);
+    println!("keyframes_promoted: {}", s.keyframes_promoted);
     println!("lost_frames: {}", s.lost_frames);
     println!("skipped_frames: {}", s.skipped_frames);
     println!("relocalisations: {}", s.relocalisations);
