@@ -511,49 +511,33 @@ impl Slam {
             || icp.visible < kf.min_overlap
             || icp.overlap < kf.min_correspondences
             || outcome.relocalised;
-        if moved && !outcome.relocalised && self.reuse_keyframe(reference, &keyframe_from_camera, &icp, &prepared)? {
-            let reference_from_camera = self.last_keyframe_from_camera;
-            self.previous =
-                Some(Tracked { prepared, reference: self.reference.unwrap_or(reference), reference_from_camera, icp });
-            return Ok(self.finish_outcome(outcome, start, false));
-        }
-        if moved {
-            let world_from_camera = self.graph.nodes[reference] * keyframe_from_camera;
-            let motion = self.keyframes[reference].motion + motion_of(&keyframe_from_camera);
-            let id = self.add_keyframe(prepared, world_from_camera, motion);
-            let information = self.information(&icp);
-            self.graph.add_edge(Edge {
-                from: reference,
-                to: id,
-                measurement: keyframe_from_camera,
-                information,
-                huber: None,
-            })?;
-            if let Some(frame) = self.frames.last_mut() {
-                // The new keyframe is this frame: it is its own reference from now on.
-                frame.keyframe = id;
-                frame.keyframe_from_camera = Pose::identity();
+        let tracked = Tracked { prepared, reference, reference_from_camera: keyframe_from_camera, icp };
+        let tracked = if moved && !outcome.relocalised { self.reuse_keyframe(tracked)? } else { Err(tracked) };
+        let tracked = match tracked {
+            Ok(reused) => {
+                self.previous = Some(reused);
+                return Ok(self.finish_outcome(outcome, start, false));
             }
+            Err(tracked) => tracked,
+        };
+        if moved {
+            let id = self.keyframe_from(tracked)?;
             outcome.loop_closures += self.close_loops(id, reference)?;
             return Ok(self.finish_outcome(outcome, start, true));
         }
-        self.previous = Some(Tracked { prepared, reference, reference_from_camera: keyframe_from_camera, icp });
+        self.previous = Some(tracked);
         Ok(self.finish_outcome(outcome, start, false))
     }
 
     /// Switches tracking to an existing keyframe near the frame instead of making a new one, when one aligns densely
     /// with enough overlap and where the tracking chain puts it (see [`KeyframeConfig::reuse_within`]). The frame's
-    /// two alignments join the old and the new reference in the pose graph. Returns whether it switched.
-    fn reuse_keyframe(
-        &mut self,
-        reference: usize,
-        reference_from_camera: &Pose,
-        icp: &IcpResult,
-        prepared: &Prepared,
-    ) -> Result<bool, SlamError> {
+    /// two alignments join the old and the new reference in the pose graph. Returns the frame as tracked against
+    /// the reused keyframe, or (`Err`) unchanged when none fits.
+    fn reuse_keyframe(&mut self, tracked: Tracked) -> Result<Result<Tracked, Tracked>, SlamError> {
+        let (reference, reference_from_camera) = (tracked.reference, tracked.reference_from_camera);
         let config = self.config.keyframes.clone();
         if config.reuse_within <= 0.0 {
-            return Ok(false);
+            return Ok(Err(tracked));
         }
         let world_from_camera = self.graph.nodes[reference] * reference_from_camera;
         // The nearest keyframe in units of the keyframe thresholds, if within `reuse_within` of both.
@@ -567,21 +551,21 @@ impl Slam {
             })
             .min_by(|a, b| a.2.total_cmp(&b.2));
         let Some((candidate, predicted, _)) = nearest else {
-            return Ok(false);
+            return Ok(Err(tracked));
         };
         let pyramid = self.pyramids.get(&self.keyframes[candidate], &self.config.pyramid);
-        let aligned = align(&pyramid, &prepared.pyramid, &predicted, &self.config.icp);
+        let aligned = align(&pyramid, &tracked.prepared.pyramid, &predicted, &self.config.icp);
         let correction = predicted.inverse() * aligned.reference_from_current;
         if !aligned.success
             || aligned.visible < config.reuse_min_overlap
             || correction.translation.vector.norm() > config.reuse_gate_m
             || rotation_angle(&correction).to_degrees() > config.reuse_gate_deg
         {
-            return Ok(false);
+            return Ok(Err(tracked));
         }
         // reference_from_candidate through the frame; the weaker of the two alignments bounds its certainty.
         let measurement = reference_from_camera * aligned.reference_from_current.inverse();
-        let (a, b) = (self.information(icp), self.information(&aligned));
+        let (a, b) = (self.information(&tracked.icp), self.information(&aligned));
         let information = if a.trace() < b.trace() { a } else { b };
         self.graph.add_edge(Edge {
             from: reference,
@@ -597,7 +581,8 @@ impl Slam {
             frame.keyframe_from_camera = aligned.reference_from_current;
         }
         self.stats.keyframes_reused += 1;
-        Ok(true)
+        let reference_from_camera = aligned.reference_from_current;
+        Ok(Ok(Tracked { prepared: tracked.prepared, reference: candidate, reference_from_camera, icp: aligned }))
     }
 
     fn finish_outcome(&self, mut outcome: FrameOutcome, start: Instant, keyframe: bool) -> FrameOutcome {
@@ -745,9 +730,19 @@ impl Slam {
     /// before it, a one-frame baseline, instead of being lost. The promoted keyframe joins the graph like any other
     /// (odometry edge, loop search).
     fn promote_previous(&mut self) -> Result<Option<(usize, usize)>, SlamError> {
-        let Some(Tracked { prepared, reference, reference_from_camera, icp }) = self.previous.take() else {
+        let Some(tracked) = self.previous.take() else {
             return Ok(None);
         };
+        let reference = tracked.reference;
+        let id = self.keyframe_from(tracked)?;
+        self.stats.keyframes_promoted += 1;
+        Ok(Some((id, reference)))
+    }
+
+    /// Makes the most recently recorded frame, tracked as `tracked`, a keyframe: a graph node where the tracking put
+    /// it, the odometry edge from its reference, and the frame's record re-expressed against itself.
+    fn keyframe_from(&mut self, tracked: Tracked) -> Result<usize, SlamError> {
+        let Tracked { prepared, reference, reference_from_camera, icp } = tracked;
         let world_from_camera = self.graph.nodes[reference] * reference_from_camera;
         let motion = self.keyframes[reference].motion + motion_of(&reference_from_camera);
         let id = self.add_keyframe(prepared, world_from_camera, motion);
@@ -760,12 +755,11 @@ impl Slam {
             huber: None,
         })?;
         if let Some(frame) = self.frames.last_mut() {
-            // That frame's record: it is its own reference now.
+            // The keyframe is that frame: it is its own reference from now on.
             frame.keyframe = id;
             frame.keyframe_from_camera = Pose::identity();
         }
-        self.stats.keyframes_promoted += 1;
-        Ok(Some((id, reference)))
+        Ok(id)
     }
 
     /// Tries the keyframes that look most like the frame, by appearance when a vocabulary exists.
