@@ -255,36 +255,41 @@ impl Lattice {
         // from r to s takes `n2` steps along the edge axes a_r … a_{s−1}, the other path `n1` steps along the rest;
         // from s to r the same axes the other way round.
         let all: Vec<u8> = (0..v as u8).collect();
-        let block = |i: usize, out: &mut Vec<f64>, walk: &dyn Fn(u32, &[u8], bool) -> f64| {
-            let vertices = &self.vertex[i * v..(i + 1) * v];
-            let edge_axes = &self.step_axis[i * v..(i + 1) * v];
-            let (mut edges, mut rest) = ([0u8; MAX_DIM + 1], [0u8; MAX_DIM + 1]);
-            for r in 0..v {
-                // r to itself: stay, or a full cycle either way.
-                out.push(1.0 + walk(vertices[r], &all, true) + walk(vertices[r], &all, false));
-                let mut on_edge = 0u32;
-                for s in r + 1..v {
-                    on_edge |= 1 << edge_axes[s - 1];
-                    let (mut ne, mut nr) = (0, 0);
-                    for j in 0..v as u8 {
-                        if on_edge & (1 << j) != 0 {
-                            edges[ne] = j;
-                            ne += 1;
-                        } else {
-                            rest[nr] = j;
-                            nr += 1;
+        // A vertex's own paths (stay, or a full cycle either way) depend on the point only: once per lattice point,
+        // not once per simplex it is a vertex of.
+        let cycles: Vec<f64> =
+            (0..m as u32).into_par_iter().map(|p| walk(p, &all, true) + walk(p, &all, false)).collect();
+        let block =
+            |i: usize, out: &mut Vec<f64>, walk: &dyn Fn(u32, &[u8], bool) -> f64, cycle: &dyn Fn(u32) -> f64| {
+                let vertices = &self.vertex[i * v..(i + 1) * v];
+                let edge_axes = &self.step_axis[i * v..(i + 1) * v];
+                let (mut edges, mut rest) = ([0u8; MAX_DIM + 1], [0u8; MAX_DIM + 1]);
+                for r in 0..v {
+                    // r to itself: stay, or a full cycle either way.
+                    out.push(1.0 + cycle(vertices[r]));
+                    let mut on_edge = 0u32;
+                    for s in r + 1..v {
+                        on_edge |= 1 << edge_axes[s - 1];
+                        let (mut ne, mut nr) = (0, 0);
+                        for j in 0..v as u8 {
+                            if on_edge & (1 << j) != 0 {
+                                edges[ne] = j;
+                                ne += 1;
+                            } else {
+                                rest[nr] = j;
+                                nr += 1;
+                            }
                         }
+                        let (edges, rest) = (&edges[..ne], &rest[..nr]);
+                        out.push(
+                            walk(vertices[r], edges, true)
+                                + walk(vertices[r], rest, false)
+                                + walk(vertices[s], edges, false)
+                                + walk(vertices[s], rest, true),
+                        );
                     }
-                    let (edges, rest) = (&edges[..ne], &rest[..nr]);
-                    out.push(
-                        walk(vertices[r], edges, true)
-                            + walk(vertices[r], rest, false)
-                            + walk(vertices[s], edges, false)
-                            + walk(vertices[s], rest, true),
-                    );
                 }
-            }
-        };
+            };
         // Inside the lattice every path exists and weighs 2^-steps: the same block for every simplex there. A point
         // is inside when every point within d steps of it has all its 2(d + 1) neighbours (a walk has at most d + 1
         // steps); found by d rounds over the neighbour table, so most pixels need no walks at all.
@@ -299,7 +304,7 @@ impl Lattice {
         }
         let free_walk = |_: u32, axes: &[u8], _: bool| halves[axes.len()];
         let mut interior = Vec::new();
-        block(0, &mut interior, &free_walk);
+        block(0, &mut interior, &free_walk, &|_| 2.0 * halves[v]);
         // Pixels in contiguous pieces in parallel; within a piece each distinct simplex's block is computed once
         // (image neighbours mostly share simplices: the previous pixel's is checked before the map).
         let size = (d + 1) * (d + 2) / 2;
@@ -321,7 +326,7 @@ impl Lattice {
                         _ => {
                             let at = *seen.entry(vertices).or_insert_with(|| {
                                 let at = blocks.len();
-                                block(i, &mut blocks, &walk);
+                                block(i, &mut blocks, &walk, &|p| cycles[p as usize]);
                                 at
                             });
                             last = Some((vertices, at));
