@@ -58,8 +58,8 @@ pub struct IcpResult {
     pub overlap: f32,
     /// Fraction of the current frame's valid points (finest level) that land on valid, unoccluded depth of the
     /// reference: how much of the view the reference sees, whatever the normals. (`overlap` also needs both normals
-    /// and their agreement, which noisy depth denies to many points of a view the reference sees whole: with it a
-    /// camera held still over a keyframe of fr1/rpy measured 0.45.)
+    /// and their agreement, which blurred, noisy depth denies to many points of a view the reference sees whole:
+    /// consecutive frames of fr1/rpy's fast turns measure 0.38–0.51 by it and 0.77–0.91 by visibility.)
     pub visible: f32,
     /// Root-mean-square point-to-plane residual of the correspondences at the finest level, metres.
     pub rmse_m: f32,

@@ -137,3 +137,22 @@ fn a_frame_of_the_wrong_size_is_an_error_naming_it() {
     .unwrap_err();
     assert!(matches!(err, SlamError::Input { index: 3, .. }), "{err}");
 }
+
+/// Why keyframes are decided by visibility, not by correspondences: during fr1/rpy's fast turns (blur, rolling
+/// shutter) a frame is seen almost whole by the frame just before it, yet keeps correspondences (both normals valid
+/// and within 30°) for fewer than the 55 % at which a keyframe is due, so that rule made a keyframe of every frame
+/// there (measured on frames 38–53: visibility 0.77–0.91, correspondences 0.38–0.51).
+#[test]
+fn consecutive_frames_in_a_fast_turn_see_each_other_while_correspondences_stay_low() {
+    use matfusion_core::Pose;
+    use matfusion_slam::icp::{align, IcpConfig};
+    use matfusion_slam::pyramid::{FramePyramid, PyramidConfig};
+    let Some(dataset) = open() else { return };
+    let config = PyramidConfig::default();
+    let pyramid = |i: usize| FramePyramid::new(&dataset.frame(i).unwrap(), &config);
+    let result = align(&pyramid(42), &pyramid(43), &Pose::identity(), &IcpConfig::default());
+    assert!(result.success, "{result:?}");
+    let keyframes = SlamConfig::default().keyframes;
+    assert!(result.visible > 0.75 && result.visible >= keyframes.min_overlap, "visible {:.3}", result.visible);
+    assert!(result.overlap < keyframes.min_overlap, "correspondences {:.3}", result.overlap);
+}
