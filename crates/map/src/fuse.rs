@@ -8,44 +8,58 @@ use rayon::prelude::*;
 use matfusion_core::{ClassProbabilities, Error, Result};
 
 use crate::config::FusionConfig;
-use crate::grid::{split_voxel, VoxelGrid};
+use crate::grid::{split_voxel, BlockCoord, VoxelGrid, BLOCK_VOXELS};
 use crate::integrate::DepthView;
 use crate::semantics::{contribution_into, BlockSemantics};
 
-/// A keyframe's semantic point cloud in its camera frame: one point per probability pixel with valid depth.
+/// A keyframe's semantic point cloud in its camera frame: one point per sampled depth pixel with valid depth,
+/// each with its colour and the class probabilities of the probability pixel covering it. The probabilities are
+/// held once per probability pixel (`rows`) and referenced by each point (`row_of_point`): a network's output is
+/// coarser than the depth image, so copying them per point would multiply 23 floats by the pixels sharing them
+/// (4 at 320×240 on 640×480: a 28 MB cloud per keyframe instead of 7 MB).
 #[derive(Debug, Clone, Default, PartialEq)]
 pub struct SemanticCloud {
     /// Points, camera frame, metres.
     pub points_camera: Vec<[f32; 3]>,
     /// Colour of each point.
     pub colours: Vec<[u8; 3]>,
-    /// Class probabilities of each point, `classes` per point.
-    pub probabilities: Vec<f32>,
+    /// Row of `rows` holding each point's class probabilities.
+    pub row_of_point: Vec<u32>,
+    /// Class probabilities of the probability image's pixels, pixel-major, `classes` per row.
+    pub rows: Vec<f32>,
     /// Number of classes.
     pub classes: usize,
 }
+
+/// Bits of a fusion key for the probability row; the voxel in its block takes the next [`VOXEL_BITS`], the block
+/// index the upper 32.
+const ROW_BITS: u32 = 23;
+const VOXEL_BITS: u32 = 9;
+const _: () = assert!(BLOCK_VOXELS <= 1 << VOXEL_BITS && ROW_BITS + VOXEL_BITS == 32);
+/// Probability images of more pixels than this cannot be keyed.
+const MAX_PROBABILITY_PIXELS: usize = 1 << ROW_BITS;
 
 impl SemanticCloud {
     /// Back-projects depth pixels of `view` (within `min_depth..max_depth`) with the class probabilities of the
     /// probability pixel covering each. Depth pixels are taken every `stride` pixels, chosen by the caller so that
     /// neighbouring points stay within a voxel of each other: sampling only one point per probability pixel would
     /// leave voxels without a distribution wherever a network's pixel is larger than a voxel (224² output on a
-    /// 640×480 frame covers 1.1 cm at 2 m).
+    /// 640×480 frame covers 1.1 cm at 2 m). Probability images of more than 2²³ pixels are an error.
     pub fn from_view(
         view: &DepthView,
         probabilities: &ClassProbabilities,
         min_depth: f32,
         max_depth: f32,
         stride: u32,
-    ) -> Self {
+    ) -> Result<Self> {
         let (w, h) = (view.camera.width, view.camera.height);
         let classes = probabilities.classes();
+        let (pw, ph) = (probabilities.width() as usize, probabilities.height() as usize);
+        if pw * ph > MAX_PROBABILITY_PIXELS {
+            return Err(Error::Invalid(format!("probabilities of {pw}×{ph} pixels: at most 2^23 pixels are fused")));
+        }
         let cam = view.camera;
         let stride = stride.max(1) as usize;
-        // Pixel-major probabilities: a point copies one contiguous row instead of gathering one value from each
-        // of the class planes (23 cache misses per point at 640×480).
-        let pw = probabilities.width() as usize;
-        let rows = matfusion_crf::planar_to_interleaved(probabilities.data(), classes);
         // Image rows in parallel, concatenated in order.
         let parts: Vec<SemanticCloud> = (0..h as usize)
             .into_par_iter()
@@ -62,19 +76,24 @@ impl SemanticCloud {
                     let c = view.colour.pixel(x as u32, y as u32);
                     part.colours.push([c[0], c[1], c[2]]);
                     let (px, py) = probabilities.pixel_for(x as u32, y as u32, w, h);
-                    let at = (py as usize * pw + px as usize) * classes;
-                    part.probabilities.extend_from_slice(&rows[at..at + classes]);
+                    part.row_of_point.push((py as usize * pw + px as usize) as u32);
                 }
                 part
             })
             .collect();
-        let mut cloud = SemanticCloud { classes, ..Default::default() };
+        // Pixel-major probabilities: a point's distribution is one contiguous row instead of one value from each
+        // of the class planes.
+        let mut cloud = SemanticCloud {
+            classes,
+            rows: matfusion_crf::planar_to_interleaved(probabilities.data(), classes),
+            ..Default::default()
+        };
         for part in parts {
             cloud.points_camera.extend(part.points_camera);
             cloud.colours.extend(part.colours);
-            cloud.probabilities.extend(part.probabilities);
+            cloud.row_of_point.extend(part.row_of_point);
         }
-        cloud
+        Ok(cloud)
     }
 
     /// Number of points.
@@ -85,6 +104,12 @@ impl SemanticCloud {
     /// Whether there are no points.
     pub fn is_empty(&self) -> bool {
         self.points_camera.is_empty()
+    }
+
+    /// Class probabilities of point `k`.
+    pub fn probabilities(&self, k: usize) -> &[f32] {
+        let row = self.row_of_point[k] as usize;
+        &self.rows[row * self.classes..(row + 1) * self.classes]
     }
 }
 
@@ -109,39 +134,69 @@ pub fn fuse(
     sign: f32,
 ) -> Result<FusionStats> {
     let l = cloud.classes;
-    if cloud.probabilities.len() != cloud.len() * l {
+    let rows = cloud.rows.len() / l.max(1);
+    if l == 0
+        || cloud.rows.len() != rows * l
+        || cloud.row_of_point.len() != cloud.len()
+        || rows > MAX_PROBABILITY_PIXELS
+    {
         return Err(Error::Invalid(format!(
-            "semantic cloud: {} points but {} probabilities for {l} classes",
+            "semantic cloud: {} points, {} rows of {} probabilities for {l} classes",
             cloud.len(),
-            cloud.probabilities.len()
+            cloud.row_of_point.len(),
+            cloud.rows.len(),
         )));
     }
+    if let Some(&bad) = cloud.row_of_point.iter().find(|&&r| r as usize >= rows) {
+        return Err(Error::Invalid(format!("semantic cloud: row {bad} of {rows}")));
+    }
     let pose = view.world_from_camera.cast::<f32>();
-    // Voxel of each point, then points grouped by voxel: one factor per voxel and keyframe.
+    // One sortable key per point: block index, voxel in the block, probability row (see `ROW_BITS`).
+    // Sorted, the points of a voxel are adjacent (one factor per voxel and keyframe) and the voxels of a block too
+    // (blocks are updated in parallel). Consecutive points mostly share a block: one hash lookup per block change.
     let grid_ref = &*grid;
-    let mut keyed: Vec<(u32, u16, u32)> = cloud
+    let chunk = 4096;
+    let keyed_parts: Vec<Vec<u64>> = cloud
         .points_camera
-        .par_iter()
-        .enumerate()
-        .filter_map(|(k, p)| {
-            let q = pose * Point3::from(Vector3::from(*p));
-            let v = [
-                (q.x / voxel_size).floor() as i32,
-                (q.y / voxel_size).floor() as i32,
-                (q.z / voxel_size).floor() as i32,
-            ];
-            let (b, i) = split_voxel(v);
-            grid_ref.find(&b).map(|index| (index, i as u16, k as u32))
+        .par_chunks(chunk)
+        .zip(cloud.row_of_point.par_chunks(chunk))
+        .map(|(points, point_rows)| {
+            let mut keys = Vec::with_capacity(points.len());
+            let mut cached: Option<(BlockCoord, Option<u32>)> = None;
+            for (p, &row) in points.iter().zip(point_rows) {
+                let q = pose * Point3::from(Vector3::from(*p));
+                let v = [
+                    (q.x / voxel_size).floor() as i32,
+                    (q.y / voxel_size).floor() as i32,
+                    (q.z / voxel_size).floor() as i32,
+                ];
+                let (b, i) = split_voxel(v);
+                let index = match cached {
+                    Some((cb, index)) if cb == b => index,
+                    _ => {
+                        let index = grid_ref.find(&b);
+                        cached = Some((b, index));
+                        index
+                    }
+                };
+                if let Some(index) = index {
+                    keys.push((index as u64) << 32 | (i as u64) << ROW_BITS | row as u64);
+                }
+            }
+            keys
         })
         .collect();
+    let mut keyed: Vec<u64> = keyed_parts.concat();
     let outside = cloud.len() - keyed.len();
     keyed.par_sort_unstable();
+    let block_of = |key: u64| (key >> 32) as u32;
+    let voxel_of = |key: u64| ((key >> ROW_BITS) & ((1 << VOXEL_BITS) - 1)) as usize;
     // Ranges of `keyed` per block, for parallel updates of disjoint blocks.
     let mut ranges: Vec<(u32, usize, usize)> = Vec::new();
-    for (n, &(b, _, _)) in keyed.iter().enumerate() {
+    for (n, &key) in keyed.iter().enumerate() {
         match ranges.last_mut() {
-            Some(r) if r.0 == b => r.2 = n + 1,
-            _ => ranges.push((b, n, n + 1)),
+            Some(r) if r.0 == block_of(key) => r.2 = n + 1,
+            _ => ranges.push((block_of(key), n, n + 1)),
         }
     }
     let mut range_of = vec![usize::MAX; grid.len()];
@@ -160,18 +215,18 @@ pub fn fuse(
             let mut voxels = 0;
             let mut s = start;
             while s < end {
-                let voxel = keyed[s].1;
+                let voxel = voxel_of(keyed[s]);
                 let mut e = s;
                 mean.iter_mut().for_each(|m| *m = 0.0);
-                while e < end && keyed[e].1 == voxel {
-                    let k = keyed[e].2 as usize;
-                    mean.iter_mut().zip(&cloud.probabilities[k * l..(k + 1) * l]).for_each(|(m, &p)| *m += p);
+                while e < end && voxel_of(keyed[e]) == voxel {
+                    let row = (keyed[e] & ((1 << ROW_BITS) - 1)) as usize;
+                    mean.iter_mut().zip(&cloud.rows[row * l..(row + 1) * l]).for_each(|(m, &p)| *m += p);
                     e += 1;
                 }
                 let n = (e - s) as f32;
                 mean.iter_mut().for_each(|m| *m /= n);
                 contribution_into(&mean, config, &mut factor);
-                semantics.apply(voxel as usize, &factor, sign);
+                semantics.apply(voxel, &factor, sign);
                 voxels += 1;
                 s = e;
             }
@@ -200,7 +255,7 @@ mod tests {
         let data = (0..classes * (pw * ph) as usize).map(|i| (i % 97) as f32 / 97.0).collect();
         let probabilities = ClassProbabilities::new(pw, ph, classes, data).unwrap();
         for stride in [1u32, 3] {
-            let cloud = SemanticCloud::from_view(&view, &probabilities, 0.1, 10.0, stride);
+            let cloud = SemanticCloud::from_view(&view, &probabilities, 0.1, 10.0, stride).unwrap();
             let mut k = 0;
             for y in (0..h).step_by(stride as usize) {
                 for x in (0..w).step_by(stride as usize) {
@@ -214,7 +269,7 @@ mod tests {
                     assert_eq!(cloud.colours[k], [c[0], c[1], c[2]]);
                     let (px, py) = probabilities.pixel_for(x, y, w, h);
                     for class in 0..classes {
-                        assert_eq!(cloud.probabilities[k * classes + class], probabilities.at(px, py, class));
+                        assert_eq!(cloud.probabilities(k)[class], probabilities.at(px, py, class));
                     }
                     k += 1;
                 }

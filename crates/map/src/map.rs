@@ -215,7 +215,8 @@ fn apply_keyframe(
             // Points at most a voxel apart at the far limit (see `SemanticCloud::from_view`).
             let f = keyframe.camera.fx.min(keyframe.camera.fy);
             let stride = ((config.voxel_size as f64 * f / config.max_depth as f64).floor() as u32).max(1);
-            let cloud = SemanticCloud::from_view(&view, &compact.expand()?, config.min_depth, config.max_depth, stride);
+            let cloud =
+                SemanticCloud::from_view(&view, &compact.expand()?, config.min_depth, config.max_depth, stride)?;
             fuse(grid, &config.fusion, config.voxel_size, &cloud, &view, sign)?
         }
         None => FusionStats::default(),

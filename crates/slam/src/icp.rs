@@ -95,24 +95,20 @@ impl Normal {
         visible: 0,
     };
 
-    #[inline]
-    fn add(h: &mut [f64; 21], j: &[f32; 6], w: f32) {
+    /// Adds one image row's sums.
+    fn add_row(&mut self, row: &RowSums) {
         let mut k = 0;
-        for (r, &jr) in j.iter().enumerate() {
-            let wr = (w * jr) as f64;
-            for &jc in &j[r..] {
-                h[k] += wr * jc as f64;
+        for r in 0..6 {
+            for c in r..6 {
+                self.geometric_h[k] += row.geometric[r][c] as f64;
+                self.photometric_h[k] += row.photometric[r][c] as f64;
                 k += 1;
             }
+            self.b[r] += (row.geometric[r][6] + row.photometric[r][6]) as f64;
         }
-    }
-
-    /// Adds one residual `e` with Jacobian row `j` and weight `w`, to the geometric or the photometric matrix.
-    fn push(&mut self, j: &[f32; 6], e: f32, w: f32, geometric: bool) {
-        Self::add(if geometric { &mut self.geometric_h } else { &mut self.photometric_h }, j, w);
-        for (b, &jr) in self.b.iter_mut().zip(j) {
-            *b += (w * jr * e) as f64;
-        }
+        self.squared_residual += row.squared_residual as f64;
+        self.correspondences += row.correspondences;
+        self.visible += row.visible;
     }
 
     fn merge(mut self, o: Normal) -> Normal {
@@ -142,6 +138,41 @@ impl Normal {
             }
         }
         m
+    }
+}
+
+/// The sums of one image row in f32, added to the f64 [`Normal`] once per row: a row holds at most a few hundred
+/// residuals, which f32 sums to about 1e-5 relative precision, and the 6 × 8 layout (Jacobian row and residual side
+/// by side) makes each residual six 8-lane fused multiply-adds instead of 27 scalar f64 updates.
+#[derive(Clone, Copy)]
+struct RowSums {
+    /// `Σ w jᵣ [j₀ … j₅, e, 0]` for each Jacobian entry r: columns 0–5 are `Jᵀ W J`, column 6 is `Jᵀ W e`.
+    geometric: [[f32; 8]; 6],
+    photometric: [[f32; 8]; 6],
+    squared_residual: f32,
+    correspondences: usize,
+    visible: usize,
+}
+
+impl RowSums {
+    const ZERO: RowSums = RowSums {
+        geometric: [[0.0; 8]; 6],
+        photometric: [[0.0; 8]; 6],
+        squared_residual: 0.0,
+        correspondences: 0,
+        visible: 0,
+    };
+
+    /// Adds one residual `e` with Jacobian row `j` and weight `w`.
+    #[inline]
+    fn push(sums: &mut [[f32; 8]; 6], j: &[f32; 6], e: f32, w: f32) {
+        let x = [j[0], j[1], j[2], j[3], j[4], j[5], e, 0.0];
+        for (row, &jr) in sums.iter_mut().zip(j) {
+            let s = w * jr;
+            for (a, &xc) in row.iter_mut().zip(&x) {
+                *a = xc.mul_add(s, *a);
+            }
+        }
     }
 }
 
@@ -201,6 +232,7 @@ fn linearise(reference: &Level, current: &Level, pose: &Pose, p: &LevelParams) -
             || Normal::ZERO,
             |mut acc, row_index| {
                 let y = row_index * p.stride;
+                let mut sums = RowSums::ZERO;
                 for x in (0..current.width).step_by(p.stride) {
                     let i = y * current.width + x;
                     let pc = current.points[i];
@@ -224,7 +256,7 @@ fn linearise(reference: &Level, current: &Level, pose: &Pose, p: &LevelParams) -
                     let k = vr * reference.width + ur;
                     let r = reference.points[k];
                     let occluded = r.z > 0.0 && (q.z - r.z).abs() > p.max_distance;
-                    acc.visible += (r.z > 0.0 && !occluded) as usize;
+                    sums.visible += (r.z > 0.0 && !occluded) as usize;
                     let n = reference.normals[k];
                     let nc = current.normals[i];
                     if r.z > 0.0
@@ -238,9 +270,9 @@ fn linearise(reference: &Level, current: &Level, pose: &Pose, p: &LevelParams) -
                             let e = n.dot(&diff);
                             let j = row(&n, &q);
                             let w = huber(e, p.huber);
-                            acc.push(&j, e, w, true);
-                            acc.squared_residual += (e * e) as f64;
-                            acc.correspondences += 1;
+                            RowSums::push(&mut sums.geometric, &j, e, w);
+                            sums.squared_residual += e * e;
+                            sums.correspondences += 1;
                         }
                     }
                     if p.photometric_weight > 0.0 && !occluded {
@@ -251,10 +283,11 @@ fn linearise(reference: &Level, current: &Level, pose: &Pose, p: &LevelParams) -
                             let (dx, dy) = (gx * cam.fx * inv_z, gy * cam.fy * inv_z);
                             let d = Vector3::new(dx, dy, -(dx * q.x + dy * q.y) * inv_z) * lambda;
                             let w = huber(e, p.huber);
-                            acc.push(&row(&d, &q), e, w, false);
+                            RowSums::push(&mut sums.photometric, &row(&d, &q), e, w);
                         }
                     }
                 }
+                acc.add_row(&sums);
                 acc
             },
         )
