@@ -98,55 +98,71 @@ struct Raster {
     intensity: Vec<f32>,
 }
 
+/// Depth of a 2×2 block: the mean of its valid values on the nearest surface (values farther than the edge ratio
+/// behind the nearest are another surface and are dropped); 0 when none is valid.
+#[inline]
+fn block_depth(block: [f32; 4], edge_depth_ratio: f32) -> f32 {
+    let nearest = block.iter().copied().filter(|&z| z > 0.0).fold(f32::INFINITY, f32::min);
+    if !nearest.is_finite() {
+        return 0.0;
+    }
+    let limit = nearest * (1.0 + edge_depth_ratio);
+    let (sum, count) = block.iter().filter(|&&z| z > 0.0 && z <= limit).fold((0.0, 0), |(s, c), &z| (s + z, c + 1));
+    sum / count as f32
+}
+
+#[inline]
+fn grey(p: &[u8]) -> f32 {
+    (0.299 * p[0] as f32 + 0.587 * p[1] as f32 + 0.114 * p[2] as f32) / 255.0
+}
+
 impl Raster {
     fn of_frame(frame: &RgbdFrame, config: &PyramidConfig) -> Self {
         let (width, height) = (frame.depth.width() as usize, frame.depth.height() as usize);
-        let scale = 1.0 / frame.depth.scale;
-        let (min, max) = (config.min_depth_m, config.max_depth_m);
-        let depth = frame
-            .depth
-            .raw
-            .data()
-            .par_iter()
-            .map(|&d| {
-                let z = d as f32 * scale;
-                if z >= min && z <= max {
-                    z
-                } else {
-                    0.0
-                }
-            })
-            .collect();
-        let intensity = frame
-            .colour
-            .data()
-            .par_chunks_exact(3)
-            .map(|p| (0.299 * p[0] as f32 + 0.587 * p[1] as f32 + 0.114 * p[2] as f32) / 255.0)
-            .collect();
+        let (raw, colour) = (frame.depth.raw.data(), frame.colour.data());
+        let mut depth = vec![0.0; width * height];
+        let mut intensity = vec![0.0; width * height];
+        depth.par_chunks_mut(width).zip(intensity.par_chunks_mut(width)).enumerate().for_each(|(y, (drow, irow))| {
+            let (raw, colour) = (&raw[y * width..(y + 1) * width], &colour[3 * y * width..3 * (y + 1) * width]);
+            for x in 0..width {
+                drow[x] = metres(raw[x], frame.depth.scale, config);
+                irow[x] = grey(&colour[3 * x..3 * x + 3]);
+            }
+        });
         Raster { width, height, depth, intensity }
     }
 
-    /// Halves the resolution: intensity by 2×2 mean, depth by the mean of the valid values on the nearest surface
-    /// of the block (values farther than the edge ratio behind the nearest are another surface and are dropped).
+    /// [`Self::of_frame`] followed by [`Self::downsampled`] in one pass (the full-resolution raster is not needed
+    /// when the finest level is coarser, and building it cost as much as the rest of the pyramid).
+    fn of_frame_halved(frame: &RgbdFrame, config: &PyramidConfig) -> Self {
+        let full = frame.depth.width() as usize;
+        let (width, height) = (full / 2, frame.depth.height() as usize / 2);
+        let (raw, colour) = (frame.depth.raw.data(), frame.colour.data());
+        let mut depth = vec![0.0; width * height];
+        let mut intensity = vec![0.0; width * height];
+        depth.par_chunks_mut(width).zip(intensity.par_chunks_mut(width)).enumerate().for_each(|(y, (drow, irow))| {
+            for x in 0..width {
+                let top = 2 * y * full + 2 * x;
+                let block = [top, top + 1, top + full, top + full + 1];
+                drow[x] =
+                    block_depth(block.map(|i| metres(raw[i], frame.depth.scale, config)), config.edge_depth_ratio);
+                irow[x] = block.iter().map(|&i| grey(&colour[3 * i..3 * i + 3])).sum::<f32>() * 0.25;
+            }
+        });
+        Raster { width, height, depth, intensity }
+    }
+
+    /// Halves the resolution: intensity by 2×2 mean, depth by [`block_depth`].
     fn downsampled(&self, edge_depth_ratio: f32) -> Self {
         let (width, height) = (self.width / 2, self.height / 2);
         let mut depth = vec![0.0; width * height];
         let mut intensity = vec![0.0; width * height];
         depth.par_chunks_mut(width).zip(intensity.par_chunks_mut(width)).enumerate().for_each(|(y, (drow, irow))| {
             for x in 0..width {
-                let idx = [(2 * y) * self.width + 2 * x, (2 * y) * self.width + 2 * x + 1];
-                let block = [idx[0], idx[1], idx[0] + self.width, idx[1] + self.width];
+                let top = (2 * y) * self.width + 2 * x;
+                let block = [top, top + 1, top + self.width, top + self.width + 1];
                 irow[x] = block.iter().map(|&i| self.intensity[i]).sum::<f32>() * 0.25;
-                let nearest = block.iter().map(|&i| self.depth[i]).filter(|&z| z > 0.0).fold(f32::INFINITY, f32::min);
-                if nearest.is_finite() {
-                    let limit = nearest * (1.0 + edge_depth_ratio);
-                    let (sum, count) = block
-                        .iter()
-                        .map(|&i| self.depth[i])
-                        .filter(|&z| z > 0.0 && z <= limit)
-                        .fold((0.0, 0), |(s, c), z| (s + z, c + 1));
-                    drow[x] = sum / count as f32;
-                }
+                drow[x] = block_depth(block.map(|i| self.depth[i]), edge_depth_ratio);
             }
         });
         Raster { width, height, depth, intensity }
@@ -154,67 +170,76 @@ impl Raster {
 
     fn into_level(self, camera: LevelCamera, edge_depth_ratio: f32) -> Level {
         let (w, h) = (self.width, self.height);
-        let points: Vec<Vector3<f32>> = (0..w * h)
-            .into_par_iter()
-            .map(|i| {
-                let z = self.depth[i];
-                let (x, y) = ((i % w) as f32, (i / w) as f32);
+        let mut points = vec![Vector3::zeros(); w * h];
+        points.par_chunks_mut(w).zip(self.depth.par_chunks(w)).enumerate().for_each(|(y, (prow, drow))| {
+            let ry = (y as f32 - camera.cy) / camera.fy;
+            for (x, (p, &z)) in prow.iter_mut().zip(drow).enumerate() {
                 if z > 0.0 {
-                    Vector3::new((x - camera.cx) * z / camera.fx, (y - camera.cy) * z / camera.fy, z)
-                } else {
-                    Vector3::zeros()
+                    *p = Vector3::new((x as f32 - camera.cx) * z / camera.fx, ry * z, z);
                 }
-            })
-            .collect();
+            }
+        });
         let continuous = |a: &Vector3<f32>, b: &Vector3<f32>| {
             a.z > 0.0 && b.z > 0.0 && (a.z - b.z).abs() <= edge_depth_ratio * a.z.min(b.z) * 2.0
         };
-        let normals: Vec<Vector3<f32>> = (0..w * h)
-            .into_par_iter()
-            .map(|i| {
-                let (x, y) = (i % w, i / w);
-                if x == 0 || y == 0 || x + 1 == w || y + 1 == h || points[i].z <= 0.0 {
-                    return Vector3::zeros();
-                }
-                let (l, r, u, d) = (&points[i - 1], &points[i + 1], &points[i - w], &points[i + w]);
-                if !(continuous(l, r) && continuous(u, d) && continuous(l, &points[i]) && continuous(u, &points[i])) {
-                    return Vector3::zeros();
-                }
-                let n = (r - l).cross(&(d - u));
-                let norm = n.norm();
-                if norm <= 0.0 {
-                    return Vector3::zeros();
-                }
-                // Orient towards the camera (the point's ray points away from it).
-                let n = n / norm;
-                if n.dot(&points[i]) > 0.0 {
-                    -n
-                } else {
-                    n
-                }
-            })
-            .collect();
-        let gradient = (0..w * h)
-            .into_par_iter()
-            .map(|i| {
-                let (x, y) = (i % w, i / w);
-                if x == 0 || y == 0 || x + 1 == w || y + 1 == h {
-                    return [0.0, 0.0];
-                }
-                let gx = 0.5 * (self.intensity[i + 1] - self.intensity[i - 1]);
-                let gy = 0.5 * (self.intensity[i + w] - self.intensity[i - w]);
-                [gx, gy]
-            })
-            .collect();
+        let normal_at = |i: usize| {
+            let p = &points[i];
+            let (l, r, u, d) = (&points[i - 1], &points[i + 1], &points[i - w], &points[i + w]);
+            if p.z <= 0.0 || !(continuous(l, r) && continuous(u, d) && continuous(l, p) && continuous(u, p)) {
+                return Vector3::zeros();
+            }
+            let n = (r - l).cross(&(d - u));
+            let norm = n.norm();
+            if norm <= 0.0 {
+                return Vector3::zeros();
+            }
+            // Orient towards the camera (the point's ray points away from it).
+            let n = n / norm;
+            if n.dot(p) > 0.0 {
+                -n
+            } else {
+                n
+            }
+        };
+        // Normals and gradients need the neighbours: the border rows and columns keep zeros.
+        let mut normals = vec![Vector3::zeros(); w * h];
+        let mut gradient = vec![[0.0; 2]; w * h];
+        if w >= 3 && h >= 3 {
+            let intensity = &self.intensity;
+            normals.par_chunks_mut(w).zip(gradient.par_chunks_mut(w)).enumerate().skip(1).take(h - 2).for_each(
+                |(y, (nrow, grow))| {
+                    for x in 1..w - 1 {
+                        let i = y * w + x;
+                        nrow[x] = normal_at(i);
+                        grow[x] =
+                            [0.5 * (intensity[i + 1] - intensity[i - 1]), 0.5 * (intensity[i + w] - intensity[i - w])];
+                    }
+                },
+            );
+        }
         Level { width: w, height: h, camera, points, normals, intensity: self.intensity, gradient }
+    }
+}
+
+/// Raw depth in metres, 0 outside the configured range.
+#[inline]
+fn metres(raw: u16, scale: f32, config: &PyramidConfig) -> f32 {
+    let z = raw as f32 / scale;
+    if z >= config.min_depth_m && z <= config.max_depth_m {
+        z
+    } else {
+        0.0
     }
 }
 
 impl FramePyramid {
     /// Builds the pyramid of a frame (colour and depth must have the camera's size; the caller checks).
     pub fn new(frame: &RgbdFrame, config: &PyramidConfig) -> Self {
-        let mut raster = Raster::of_frame(frame, config);
-        for _ in 0..config.finest_level {
+        let mut raster = match config.finest_level {
+            0 => Raster::of_frame(frame, config),
+            _ => Raster::of_frame_halved(frame, config),
+        };
+        for _ in 1..config.finest_level {
             raster = raster.downsampled(config.edge_depth_ratio);
         }
         let mut levels = Vec::with_capacity(config.levels);
