@@ -1,6 +1,7 @@
 //! The run loop: a reader thread, the tracker on the calling thread, a segmentation worker and a mapping worker,
 //! joined by bounded channels. Frames travel forward once; loop closures send corrected keyframe poses to the
-//! mapper, which re-integrates the keyframes that moved.
+//! mapper, which re-integrates the keyframes that moved. The segmentation and mapping workers each run their
+//! parallel loops in a rayon pool of their own (see `in_own_pool`); the tracker uses the global one.
 
 use std::collections::HashMap;
 use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
@@ -184,9 +185,11 @@ pub fn run(
         let segment_map_tx = map_tx.clone();
         let not_segmented = &not_segmented;
         scope.spawn(move || {
-            segment_keyframes(segmenter, min_interval_s, not_segmented, job_rx, segment_map_tx, prediction_tx)
+            in_own_pool("segment", || {
+                segment_keyframes(segmenter, min_interval_s, not_segmented, job_rx, segment_map_tx, prediction_tx)
+            })
         });
-        let mapper = scope.spawn(move || map_keyframes(map, map_rx));
+        let mapper = scope.spawn(move || in_own_pool("map", || map_keyframes(map, map_rx)));
 
         'frames: for (index, frame, read_s) in frame_rx {
             // Dropped frames never reach this loop, so every index up to this one has been handled.
@@ -412,6 +415,22 @@ fn map_keyframes(mut map: SemanticMap, messages: Receiver<MapperMessage>) -> Res
         }
     }
     Ok(MapperOutcome { map, labelled, reintegrated, mapping_seconds, reintegration_seconds })
+}
+
+/// Runs a stage in a rayon pool of its own, so that its parallel loops queue behind its own work only: in the
+/// shared global pool the tracker's short loops waited behind a segmentation's long ones (tracking took 57 ms per
+/// frame during a run, 17 ms alone). The OS shares the cores between the pools. Falls back to the global pool if
+/// a pool cannot be made.
+fn in_own_pool<R: Send>(stage: &str, f: impl FnOnce() -> R + Send) -> R {
+    let stage = stage.to_string();
+    let pool = rayon::ThreadPoolBuilder::new()
+        .num_threads(rayon::current_num_threads())
+        .thread_name(move |i| format!("{stage}-{i}"))
+        .build();
+    match pool {
+        Ok(pool) => pool.install(f),
+        Err(_) => f(),
+    }
 }
 
 fn mean_ms(seconds: &[f64]) -> f64 {
