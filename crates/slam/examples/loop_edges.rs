@@ -1,0 +1,73 @@
+//! Why loop closure helps or hurts on a synthetic loop: renders a `corridor` (or `office`) loop, runs the tracker with
+//! and without loop closure, prints the ATE of all frames and of the keyframes, then every non-odometry edge of the
+//! graph with its measurement error against ground truth, the relative error after optimisation and the range of
+//! its information's eigenvalues. Run: `cargo run --release -p matfusion-slam --example loop_edges [SEED [office]]`.
+use matfusion_core::se3::rotation_angle;
+use matfusion_core::{RgbdFrame, StampedPose, Trajectory};
+use matfusion_eval::absolute_trajectory_error;
+use matfusion_slam::{run_sequence, Slam, SlamConfig};
+use matfusion_synth::{PathKind, Preset, Sequence, SynthConfig, TextureLibrary, TextureSearch};
+
+fn ate_mm(pairs: &[(StampedPose, StampedPose)]) -> f64 {
+    let estimate = Trajectory::new(pairs.iter().map(|p| p.0).collect());
+    let truth = Trajectory::new(pairs.iter().map(|p| p.1).collect());
+    absolute_trajectory_error(&truth, &estimate, 0.02, false).unwrap().translation.rmse * 1e3
+}
+
+fn main() {
+    let seed: u64 = std::env::args().nth(1).map(|s| s.parse().unwrap()).unwrap_or(31);
+    let preset = if std::env::args().nth(2).as_deref() == Some("office") { Preset::Office } else { Preset::Corridor };
+    let library = TextureLibrary::load(&TextureSearch::default());
+    let mut config = SynthConfig { preset, seed, frames: 600, ..Default::default() };
+    config.path.kind = PathKind::Loop;
+    let sequence = Sequence::new(&config, &library).unwrap();
+    let rendered: Vec<RgbdFrame> = (0..600).map(|i| sequence.rgbd_frame(i).unwrap()).collect();
+    let truth_at = |t: f64| rendered.iter().find(|f| f.timestamp == t).unwrap().ground_truth.unwrap();
+    let mut last = None;
+    for loops in [false, true] {
+        let mut slam_config = SlamConfig::default();
+        slam_config.loops.enabled = loops;
+        let mut slam = Slam::new(slam_config, *sequence.camera()).unwrap();
+        let report = run_sequence(&mut slam, 600, |i| Ok::<_, String>(rendered[i].clone()), |_| {}).unwrap();
+        let stamped = |timestamp, world_from_camera| StampedPose { timestamp, world_from_camera };
+        let all: Vec<_> = report.trajectory.iter().map(|&(_, t, p)| (stamped(t, p), stamped(t, truth_at(t)))).collect();
+        let keyframes: Vec<_> = slam
+            .keyframes()
+            .iter()
+            .map(|k| {
+                (
+                    stamped(k.frame.timestamp, slam.keyframe_pose(k.id)),
+                    stamped(k.frame.timestamp, truth_at(k.frame.timestamp)),
+                )
+            })
+            .collect();
+        println!("loops {loops}: ATE all frames {:.2} mm, keyframes {:.2} mm", ate_mm(&all), ate_mm(&keyframes));
+        last = Some(slam);
+    }
+    let slam = last.unwrap();
+    let (keyframes, graph) = (slam.keyframes(), slam.pose_graph());
+    let truth = |k: usize| keyframes[k].frame.ground_truth.unwrap();
+    let mut odometry = Vec::new();
+    for e in &graph.edges {
+        let true_relative = truth(e.from).inverse() * truth(e.to);
+        let error = true_relative.inverse() * e.measurement;
+        if e.huber.is_none() && e.to == e.from + 1 {
+            odometry.push(error.translation.vector.norm_squared());
+            continue;
+        }
+        let optimised = true_relative.inverse() * (graph.nodes[e.from].inverse() * graph.nodes[e.to]);
+        let eigen = e.information.symmetric_eigen().eigenvalues;
+        println!(
+            "edge {:>3} -> {:>3}: measurement error {:.2} mm {:.3}°, after optimisation {:.2} mm, information eigenvalues {:.1e}..{:.1e}",
+            e.from,
+            e.to,
+            error.translation.vector.norm() * 1e3,
+            rotation_angle(&error).to_degrees(),
+            optimised.translation.vector.norm() * 1e3,
+            eigen.min(),
+            eigen.max()
+        );
+    }
+    let rms = (odometry.iter().sum::<f64>() / odometry.len().max(1) as f64).sqrt();
+    println!("odometry edges: {}, measurement error rms {:.2} mm", odometry.len(), rms * 1e3);
+}
