@@ -48,6 +48,25 @@ fn main() {
     let (keyframes, graph) = (slam.keyframes(), slam.pose_graph());
     let truth = |k: usize| keyframes[k].frame.ground_truth.unwrap();
     let mut odometry = Vec::new();
+    // Squared Mahalanobis distance of each edge at the true poses (6 on average for a well-weighted edge).
+    let chi2 = |e: &matfusion_slam::Edge| {
+        let r = matfusion_core::se3::se3_log(&(e.measurement.inverse() * truth(e.from).inverse() * truth(e.to)));
+        (r.transpose() * e.information * r)[(0, 0)]
+    };
+    let (mut odometry_chi2, mut other_chi2) = (Vec::new(), Vec::new());
+    for e in &graph.edges {
+        if e.huber.is_none() && e.to == e.from + 1 {
+            odometry_chi2.push(chi2(e))
+        } else {
+            other_chi2.push(chi2(e))
+        }
+    }
+    let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len().max(1) as f64;
+    // The true poses aligned on the first node (the graph's gauge).
+    let gauge = graph.nodes[0] * truth(0).inverse();
+    let true_nodes: Vec<_> = (0..graph.nodes.len()).map(|k| gauge * truth(k)).collect();
+    println!("graph cost: optimised {:.1}, at the true poses {:.1}", graph.cost(), graph.cost_at(&true_nodes));
+    println!("mean χ² at the true poses: odometry {:.1}, other edges {:.1}", mean(&odometry_chi2), mean(&other_chi2));
     for e in &graph.edges {
         let true_relative = truth(e.from).inverse() * truth(e.to);
         let error = true_relative.inverse() * e.measurement;
