@@ -141,7 +141,7 @@ pub fn fuse(
         || rows > MAX_PROBABILITY_PIXELS
     {
         return Err(Error::Invalid(format!(
-            "semantic cloud: {} points, {} rows of {} probabilities for {l} classes",
+            "semantic cloud: {} points with {} row references and {} probabilities for {l} classes",
             cloud.len(),
             cloud.row_of_point.len(),
             cloud.rows.len(),

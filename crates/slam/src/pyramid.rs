@@ -256,3 +256,43 @@ impl FramePyramid {
         FramePyramid { levels, finest_level: config.finest_level }
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use matfusion_core::{DepthImage, Image, PinholeCamera};
+
+    /// A frame with depth edges, a hole, missing and out-of-range pixels, and varied colour.
+    fn frame(width: u32, height: u32) -> RgbdFrame {
+        let depth: Vec<u16> = (0..width * height)
+            .map(|i| match (i % 11, (i / width) % 7) {
+                _ if i % width < 4 && i / width < 4 => 0,
+                (0, _) => 0,
+                (1, _) => 9000,
+                (_, 3) => 1200 + (i % 5) as u16,
+                _ => 2500 + (i % 13) as u16 * 20,
+            })
+            .collect();
+        let colour: Vec<u8> = (0..width * height * 3).map(|i| (i * 37 % 251) as u8).collect();
+        RgbdFrame {
+            index: 0,
+            timestamp: 0.0,
+            colour: Image::from_vec(width, height, 3, colour).unwrap(),
+            depth: DepthImage::new(Image::from_vec(width, height, 1, depth).unwrap(), 1000.0).unwrap(),
+            camera: PinholeCamera::new(width, height, 50.0, 50.0, width as f64 / 2.0, height as f64 / 2.0),
+            ground_truth: None,
+            labels: None,
+        }
+    }
+
+    #[test]
+    fn the_one_pass_half_resolution_raster_equals_full_resolution_then_halved() {
+        let (frame, config) = (frame(48, 36), PyramidConfig::default());
+        let two_pass = Raster::of_frame(&frame, &config).downsampled(config.edge_depth_ratio);
+        let one_pass = Raster::of_frame_halved(&frame, &config);
+        assert_eq!((one_pass.width, one_pass.height), (24, 18));
+        assert_eq!(one_pass.depth, two_pass.depth);
+        assert_eq!(one_pass.intensity, two_pass.intensity);
+        assert!(one_pass.depth.iter().any(|&z| z == 0.0) && one_pass.depth.iter().any(|&z| z > 0.0));
+    }
+}
