@@ -134,6 +134,14 @@ fn main() {
         let interleaved = matfusion_crf::planar_to_interleaved(&unary, labels);
         let learned_it5 = median_ms(|| drop(learned_crf.forward(&interleaved, 5).unwrap()), reps);
         println!("{tag}_crf_rnn_setup_ms: {learned_setup:.1}");
+        // The same setup kernel by kernel: the smoothness kernel depends on the image size only.
+        let kernel_setup = |features: &[f32], dim: usize| {
+            median_ms(|| drop(Kernel::new(features, dim, Normalization::DivideByOnes, true).unwrap()), reps)
+        };
+        let smooth_ms = kernel_setup(&position_features(w, h, learned.sxy_gauss), 2);
+        let appearance_features = bilateral_features(&rgb, w, h, learned.sxy_bilateral, learned.srgb);
+        println!("{tag}_crf_rnn_setup_smooth_kernel_ms: {smooth_ms:.1}");
+        println!("{tag}_crf_rnn_setup_appearance_kernel_ms: {:.1}", kernel_setup(&appearance_features, 5));
         println!("{tag}_crf_rnn_it5_ms: {learned_it5:.1}");
         // Components.
         let features = bilateral_features(&rgb, w, h, 80.0, 13.0);

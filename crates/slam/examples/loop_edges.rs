@@ -1,6 +1,6 @@
 //! Why loop closure helps or hurts on a synthetic loop: renders a `corridor` (or `office`) loop, runs the tracker with
 //! and without loop closure, prints the ATE of all frames and of the keyframes, then every non-odometry edge of the
-//! graph with its measurement error against ground truth, the relative error after optimisation and the range of
+//! graph (odometry: edges between consecutive keyframes) with its measurement error against ground truth, the relative error after optimisation and the range of
 //! its information's eigenvalues. Run: `cargo run --release -p matfusion-slam --example loop_edges [SEED [office]]`.
 use matfusion_core::se3::rotation_angle;
 use matfusion_core::{RgbdFrame, StampedPose, Trajectory};
@@ -55,8 +55,13 @@ fn main() {
     };
     let (mut odometry_chi2, mut other_chi2) = (Vec::new(), Vec::new());
     for e in &graph.edges {
-        if e.huber.is_none() && e.to == e.from + 1 {
-            odometry_chi2.push(chi2(e))
+        if e.to == e.from + 1 {
+            odometry_chi2.push(chi2(e));
+            if std::env::var("ODOMETRY").is_ok() {
+                let error = (truth(e.from).inverse() * truth(e.to)).inverse() * e.measurement;
+                let (mm, deg) = (error.translation.vector.norm() * 1e3, rotation_angle(&error).to_degrees());
+                println!("odometry {:>3}: chi2 {:6.1} error {mm:.2} mm {deg:.3}°", e.from, chi2(e));
+            }
         } else {
             other_chi2.push(chi2(e))
         }
@@ -70,7 +75,7 @@ fn main() {
     for e in &graph.edges {
         let true_relative = truth(e.from).inverse() * truth(e.to);
         let error = true_relative.inverse() * e.measurement;
-        if e.huber.is_none() && e.to == e.from + 1 {
+        if e.to == e.from + 1 {
             odometry.push(error.translation.vector.norm_squared());
             continue;
         }

@@ -32,6 +32,11 @@ pub struct IcpConfig {
     /// Every `finest_stride`-th row and column of the finest level is used (1 = all; the coarser levels always use
     /// every pixel).
     pub finest_stride: usize,
+    /// Depth beyond which residuals count less, metres: a structured-light sensor's axial noise grows with z²
+    /// (Khoshelham & Elberink 2012), so both terms of a point at depth z > this are weighted by (this / z)⁴,
+    /// 1/σ(z)² relative to σ here. Without it the far, noisy points of a view weigh as much as the near ones and
+    /// edges look more certain than they are. 0 weighs all residuals alike.
+    pub noise_depth_m: f32,
 }
 
 impl Default for IcpConfig {
@@ -45,6 +50,7 @@ impl Default for IcpConfig {
             min_overlap: 0.3,
             convergence: 1e-6,
             finest_stride: 2,
+            noise_depth_m: 1.0,
         }
     }
 }
@@ -219,6 +225,7 @@ struct LevelParams {
     min_normal_cos: f32,
     photometric_weight: f32,
     huber: f32,
+    noise_depth: f32,
 }
 
 /// One linearisation of both terms at `reference_from_current` over all current pixels of a level.
@@ -256,6 +263,15 @@ fn linearise(reference: &Level, current: &Level, pose: &Pose, p: &LevelParams) -
                     let k = vr * reference.width + ur;
                     let r = reference.points[k];
                     let occluded = r.z > 0.0 && (q.z - r.z).abs() > p.max_distance;
+                    // σ(z) relative to σ(noise_depth) (see IcpConfig::noise_depth_m); the geometric Huber threshold scales with
+                    // it (the intensity noise does not grow with depth).
+                    let sigma = if q.z > p.noise_depth && p.noise_depth > 0.0 {
+                        let ratio = q.z / p.noise_depth;
+                        ratio * ratio
+                    } else {
+                        1.0
+                    };
+                    let noise_weight = 1.0 / (sigma * sigma);
                     sums.visible += (r.z > 0.0 && !occluded) as usize;
                     let n = reference.normals[k];
                     let nc = current.normals[i];
@@ -269,7 +285,7 @@ fn linearise(reference: &Level, current: &Level, pose: &Pose, p: &LevelParams) -
                         if diff.norm_squared() <= p.max_distance * p.max_distance {
                             let e = n.dot(&diff);
                             let j = row(&n, &q);
-                            let w = huber(e, p.huber);
+                            let w = huber(e, p.huber * sigma) * noise_weight;
                             RowSums::push(&mut sums.geometric, &j, e, w);
                             sums.squared_residual += e * e;
                             sums.correspondences += 1;
@@ -282,7 +298,7 @@ fn linearise(reference: &Level, current: &Level, pose: &Pose, p: &LevelParams) -
                             let inv_z = 1.0 / q.z;
                             let (dx, dy) = (gx * cam.fx * inv_z, gy * cam.fy * inv_z);
                             let d = Vector3::new(dx, dy, -(dx * q.x + dy * q.y) * inv_z) * lambda;
-                            let w = huber(e, p.huber);
+                            let w = huber(e, p.huber) * noise_weight;
                             RowSums::push(&mut sums.photometric, &row(&d, &q), e, w);
                         }
                     }
@@ -325,6 +341,7 @@ pub fn align(reference: &FramePyramid, current: &FramePyramid, initial: &Pose, c
             min_normal_cos,
             photometric_weight: config.photometric_weight,
             huber: config.huber_m * (1 << level) as f32,
+            noise_depth: config.noise_depth_m,
         };
         let (r, c) = (&reference.levels[level], &current.levels[level]);
         solvable = true;

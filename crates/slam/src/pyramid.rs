@@ -293,6 +293,6 @@ mod tests {
         assert_eq!((one_pass.width, one_pass.height), (24, 18));
         assert_eq!(one_pass.depth, two_pass.depth);
         assert_eq!(one_pass.intensity, two_pass.intensity);
-        assert!(one_pass.depth.iter().any(|&z| z == 0.0) && one_pass.depth.iter().any(|&z| z > 0.0));
+        assert!(one_pass.depth.contains(&0.0) && one_pass.depth.iter().any(|&z| z > 0.0));
     }
 }

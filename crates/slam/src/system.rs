@@ -177,6 +177,9 @@ impl SlamConfig {
         if self.icp.iterations.is_empty() || self.icp.iterations.iter().all(|&n| n == 0) {
             return bad("icp.iterations must list at least one level with iterations");
         }
+        if !(self.icp.noise_depth_m >= 0.0 && self.icp.noise_depth_m.is_finite()) {
+            return bad("icp.noise_depth_m must be a finite depth ≥ 0");
+        }
         if self.orb.max_features < 8 || self.orb.levels == 0 || self.orb.scale_factor <= 1.0 {
             return bad("orb needs max_features ≥ 8, levels ≥ 1, scale_factor > 1");
         }

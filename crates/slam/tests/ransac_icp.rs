@@ -1,7 +1,7 @@
 //! RANSAC and dense ICP on data with a known answer.
 
 use matfusion_core::se3::{rotation_angle, se3_exp};
-use matfusion_core::Pose;
+use matfusion_core::{DepthImage, Image, PinholeCamera, Pose, RgbdFrame};
 use matfusion_slam::icp::{align, IcpConfig};
 use matfusion_slam::pyramid::{FramePyramid, PyramidConfig};
 use matfusion_slam::ransac::{ransac_rigid, RansacConfig};
@@ -78,5 +78,41 @@ fn icp_converges_on_a_synthetic_pair_with_a_known_offset() {
             "photometric {photometric_weight}: {:.2} mm, {r:.3}° (from {t0:.3} m, {r0:.2}°)",
             t * 1e3
         );
+    }
+}
+
+/// A textured fronto-parallel plane `depth_m` in front of a 160×120 camera.
+fn plane(depth_m: f64) -> RgbdFrame {
+    let (w, h) = (160u32, 120u32);
+    let depth = vec![(depth_m * 5000.0) as u16; (w * h) as usize];
+    let colour: Vec<u8> = (0..w * h * 3).map(|i| ((i / 3 % w) * 7 + (i / 3 / w) * 13) as u8).collect();
+    RgbdFrame {
+        index: 0,
+        timestamp: 0.0,
+        colour: Image::from_vec(w, h, 3, colour).unwrap(),
+        depth: DepthImage::new(Image::from_vec(w, h, 1, depth).unwrap(), 5000.0).unwrap(),
+        camera: PinholeCamera::new(w, h, 130.0, 130.0, 80.0, 60.0),
+        ground_truth: None,
+        labels: None,
+    }
+}
+
+#[test]
+fn residuals_beyond_the_noise_depth_weigh_as_the_inverse_axial_noise_variance() {
+    // A point-to-plane residual on a plane with normal z has the Jacobian's translation part (0, 0, 1) wherever the
+    // point is, so the Hessian's t_z t_z entry is the sum of the residuals' weights: the count of correspondences
+    // when all weigh alike, (noise_depth / z)⁴ of it beyond the noise depth (axial noise σ ∝ z²).
+    let pyramid = PyramidConfig { finest_level: 0, ..Default::default() };
+    for (depth_m, expected) in [(0.8, 1.0), (2.0, 1.0 / 16.0), (3.0, 1.0 / 81.0)] {
+        let frame = plane(depth_m);
+        let levels = FramePyramid::new(&frame, &pyramid);
+        let weight = |noise_depth_m: f32| {
+            let icp = IcpConfig { noise_depth_m, finest_stride: 1, iterations: vec![1], ..Default::default() };
+            let result = align(&levels, &levels, &Pose::identity(), &icp);
+            assert!(result.correspondences > 10_000, "{depth_m} m: {} correspondences", result.correspondences);
+            result.hessian[(2, 2)]
+        };
+        let ratio = weight(1.0) / weight(0.0);
+        assert!((ratio - expected).abs() < 1e-3 * expected, "{depth_m} m: weight ratio {ratio}, expected {expected}");
     }
 }

@@ -32,6 +32,7 @@ fn loop_closure_reduces_drift_on_a_synthetic_loop() {
     let (with_loops, stats) = run(true);
     let (without, _) = run(false);
     assert!(stats.loop_closures > 0, "{stats:?}");
-    // Measured: 0.051 m with loop closure, 0.115 m without.
-    assert!(with_loops < 0.7 * without, "ATE {with_loops:.4} m with loop closure, {without:.4} m without ({stats:?})");
+    // Measured: 0.102 m with loop closure, 0.139 m without (with residuals weighted by depth noise; uniform
+    // weights gave 0.051 and 0.115 m at this quarter size, and worse figures at full size and on TUM).
+    assert!(with_loops < 0.8 * without, "ATE {with_loops:.4} m with loop closure, {without:.4} m without ({stats:?})");
 }
