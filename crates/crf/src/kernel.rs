@@ -2,8 +2,9 @@
 
 use serde::{Deserialize, Serialize};
 
-use crate::lattice::{Lattice, Scaling};
+use crate::lattice::{Lattice, PaddedWorkspace, Scaling};
 use crate::real::Real;
+use crate::simd::Row;
 use crate::CrfError;
 
 /// How a kernel's filter output is normalised.
@@ -104,6 +105,28 @@ impl Kernel {
     pub fn message<T: Real, const C: usize>(&self, workspace: &KernelWorkspace<T>, q: &[T], i: usize, out: &mut [T]) {
         let filtered = workspace.lattice.filtered(out.len());
         self.lattice.slice_point::<T, C>(&filtered, i, out, q, &self.scaling(false));
+    }
+
+    /// [`Kernel::prepare`] for f32 with rows padded to `V` whole vectors (`tail`: the last vector's class lanes).
+    pub(crate) fn prepare_padded<const V: usize>(
+        &self,
+        q: &[f32],
+        classes: usize,
+        tail: wide::f32x8,
+        workspace: &mut PaddedWorkspace,
+    ) {
+        self.lattice.splat_blur_padded::<V>(q, classes, tail, self.scaling(false).input, workspace);
+    }
+
+    /// [`Kernel::message`] after [`Kernel::prepare_padded`] (`q_i`: pixel i's row of the same q, padding zero).
+    #[inline(always)]
+    pub(crate) fn message_padded<const V: usize>(
+        &self,
+        workspace: &PaddedWorkspace,
+        i: usize,
+        q_i: impl FnOnce() -> Row<V>,
+    ) -> Row<V> {
+        self.lattice.slice_padded::<V>(workspace, i, q_i, &self.scaling(false))
     }
 
     /// The per-pixel factors of the normalisation around the raw filter (`transpose`: for `K̃ᵀ`).

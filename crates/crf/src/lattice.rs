@@ -15,6 +15,9 @@ use rayon::prelude::*;
 use crate::real::Real;
 use crate::CrfError;
 
+mod padded;
+pub use padded::PaddedWorkspace;
+
 /// Largest feature dimension supported (lattice keys pack 16 coordinates).
 pub const MAX_DIM: usize = 16;
 

@@ -10,6 +10,7 @@ pub mod kernel;
 pub mod lattice;
 pub mod meanfield;
 pub mod real;
+mod simd;
 pub mod testing;
 
 use rayon::prelude::*;

@@ -10,8 +10,12 @@
 
 use rayon::prelude::*;
 
+use wide::f32x8;
+
 use crate::kernel::{Kernel, KernelWorkspace};
+use crate::lattice::PaddedWorkspace;
 use crate::real::Real;
+use crate::simd::{self, Row};
 use crate::CrfError;
 
 /// An L×L class matrix, with the structure that allows O(L) application recognised once.
@@ -202,22 +206,6 @@ pub struct CrfGradients<T> {
     pub compatibility: Vec<f64>,
 }
 
-/// Softmax of one pixel's values, in place, with the maximum subtracted for stability.
-#[inline]
-fn softmax_row<T: Real>(row: &mut [T]) {
-    let max = row.iter().fold(row[0], |m, &v| if v > m { v } else { m });
-    // Separate passes: the exponentials vectorise only without the running sum in the same loop. In blocks of eight:
-    // over 23 values as one loop the compiler chose four lanes and rebuilt the polynomial's constants per block.
-    for block in row.chunks_mut(8) {
-        for v in block.iter_mut() {
-            *v = (*v - max).exp_nonpositive();
-        }
-    }
-    let sum = row.iter().fold(T::ZERO, |s, &v| s + v);
-    let inv = T::ONE / sum;
-    row.iter_mut().for_each(|v| *v = *v * inv);
-}
-
 impl DenseCrf {
     /// A CRF with the given terms and compatibility.
     pub fn new(classes: usize, terms: Vec<PairwiseTerm>, compatibility: ClassMatrix) -> Result<Self, CrfError> {
@@ -322,6 +310,16 @@ impl DenseCrf {
     /// compatibility, unary and softmax.
     fn step<T: Real>(&self, unary: &[T], q: &[T], next: &mut [T], state: &mut IterationState<T>) {
         let l = self.classes;
+        if let (Some(unary), Some(q), Some(next)) = (T::as_f32(unary), T::as_f32(q), T::as_f32_mut(next)) {
+            let padded = &mut state.padded;
+            match l.div_ceil(8) {
+                1 => return self.step_padded::<1>(unary, q, next, padded),
+                2 => return self.step_padded::<2>(unary, q, next, padded),
+                3 => return self.step_padded::<3>(unary, q, next, padded),
+                4 => return self.step_padded::<4>(unary, q, next, padded),
+                _ => {}
+            }
+        }
         // Splat and blur each kernel; the slices happen below, pixel by pixel, where the messages are consumed.
         state.workspaces.resize_with(self.terms.len(), KernelWorkspace::default);
         for (term, workspace) in self.terms.iter().zip(state.workspaces.iter_mut()) {
@@ -359,6 +357,106 @@ impl DenseCrf {
         }
     }
 
+    /// [`DenseCrf::step`] in f32 for at most 8 `V` classes, each pixel's values in `V` whole vectors (padding lanes
+    /// zero): the same operations as the generic step, with fused multiply-adds and lane-parallel reductions.
+    fn step_padded<const V: usize>(
+        &self,
+        unary: &[f32],
+        q: &[f32],
+        next: &mut [f32],
+        workspaces: &mut Vec<PaddedWorkspace>,
+    ) {
+        let l = self.classes;
+        let tail = simd::tail_mask::<V>(l);
+        workspaces.resize_with(self.terms.len(), PaddedWorkspace::default);
+        for (term, workspace) in self.terms.iter().zip(workspaces.iter_mut()) {
+            term.kernel.prepare_padded::<V>(q, l, tail, workspace);
+        }
+        let workspaces = &workspaces[..];
+        let scalar_weights: Option<Vec<f32>> = self
+            .terms
+            .iter()
+            .map(|t| match t.weight.structure {
+                Structure::Scaled(w) => Some(w as f32),
+                _ => None,
+            })
+            .collect();
+        let potts = match self.compatibility.structure {
+            Structure::Potts(a) => Some(a as f32),
+            _ => None,
+        };
+        // Otherwise the products μ W_k, each column as a padded row.
+        let combined: Vec<Vec<Row<V>>> = match (&scalar_weights, potts) {
+            (Some(_), Some(_)) => Vec::new(),
+            _ => self
+                .terms
+                .iter()
+                .map(|t| {
+                    let columns: Vec<f32> = column_major(&self.compatibility.times(&t.weight), l);
+                    columns.chunks_exact(l).map(|c| simd::load_row_masked::<V>(c, 0, tail)).collect()
+                })
+                .collect(),
+        };
+        // Pixels in blocks, in order within a block: each row is stored as whole vectors that run into the next
+        // pixel's row, which is written right after (the block's last row is stored exactly).
+        const BLOCK: usize = 256;
+        let z_row = |i: usize| -> Row<V> {
+            let q_i = || simd::load_row_masked::<V>(q, i * l, tail);
+            let u_i = simd::load_row::<V>(unary, i * l);
+            let terms = self.terms.iter().zip(workspaces);
+            let mut z = [f32x8::ZERO; V];
+            match (&scalar_weights, potts) {
+                (Some(w), Some(a)) => {
+                    let mut p = [f32x8::ZERO; V];
+                    for ((term, workspace), &w_k) in terms.zip(w) {
+                        simd::axpy_row(&mut p, w_k, &term.kernel.message_padded::<V>(workspace, i, q_i));
+                    }
+                    // Z = −U − a (Σ_j P_j − P).
+                    let (sum, a) = (f32x8::splat(simd::row_sum(&p)), f32x8::splat(a));
+                    for ((zv, &pv), &uv) in z.iter_mut().zip(&p).zip(&u_i) {
+                        *zv = (pv - sum).mul_sub(a, uv);
+                    }
+                }
+                _ => {
+                    for (zv, &uv) in z.iter_mut().zip(&u_i) {
+                        *zv = -uv;
+                    }
+                    for ((term, workspace), columns) in terms.zip(&combined) {
+                        let message = term.kernel.message_padded::<V>(workspace, i, q_i);
+                        let mut values = [0f32; 32];
+                        for (k, v) in message.iter().enumerate() {
+                            values[8 * k..8 * k + 8].copy_from_slice(&v.to_array());
+                        }
+                        for (column, &mj) in columns.iter().zip(&values) {
+                            let mj = f32x8::splat(mj);
+                            for (zv, &c) in z.iter_mut().zip(column) {
+                                *zv = mj.mul_neg_add(c, *zv);
+                            }
+                        }
+                    }
+                }
+            }
+            z
+        };
+        next.par_chunks_mut(l * BLOCK).enumerate().for_each(|(b, out)| {
+            let count = out.len() / l;
+            let mut k = 0;
+            while k + 8 <= count {
+                let mut rows: [Row<V>; 8] = std::array::from_fn(|r| z_row(b * BLOCK + k + r));
+                simd::softmax_rows8(&mut rows, tail);
+                for (r, z) in rows.iter().enumerate() {
+                    simd::store_row(out, (k + r) * l, l, z, k + r + 1 < count);
+                }
+                k += 8;
+            }
+            for k in k..count {
+                let mut z = z_row(b * BLOCK + k);
+                simd::softmax_row(&mut z, tail);
+                simd::store_row(out, k * l, l, &z, k + 1 < count);
+            }
+        });
+    }
+
     /// Pixel i of a mean-field step: its messages, weighting, compatibility, unary and softmax, into `z_i`.
     #[inline(always)]
     fn update_pixel<T: Real, const C: usize>(&self, u: &Update<'_, T>, i: usize, z_i: &mut [T], scratch: &mut [T]) {
@@ -394,7 +492,7 @@ impl DenseCrf {
                         *pv += w_k * mv;
                     }
                 }
-                let sum = p.iter().fold(T::ZERO, |s, &v| s + v);
+                let sum = T::sum(p);
                 for ((zv, &pv), &uv) in z_i.iter_mut().zip(p.iter()).zip(u_i) {
                     *zv = -uv - a * (sum - pv);
                 }
@@ -409,7 +507,7 @@ impl DenseCrf {
                 }
             }
         }
-        softmax_row(z_i);
+        T::softmax(z_i);
     }
 
     /// Backpropagates `grad_q` (∂L/∂Q^T, n × L) through all iterations of `trace`.
@@ -519,11 +617,13 @@ struct Update<'a, T> {
 struct IterationState<T> {
     /// One per term: both kernels' blurred lattices are needed at once.
     workspaces: Vec<KernelWorkspace<T>>,
+    /// The same for the padded f32 step.
+    padded: Vec<PaddedWorkspace>,
 }
 
 impl<T: Real> IterationState<T> {
     fn new(terms: usize) -> Self {
-        IterationState { workspaces: (0..terms).map(|_| KernelWorkspace::default()).collect() }
+        IterationState { workspaces: (0..terms).map(|_| KernelWorkspace::default()).collect(), padded: Vec::new() }
     }
 }
 
@@ -534,7 +634,7 @@ fn initial_marginals<T: Real>(unary: &[T], classes: usize) -> Vec<T> {
         for (a, &b) in row.iter_mut().zip(u) {
             *a = -b;
         }
-        softmax_row(row);
+        T::softmax(row);
     });
     q
 }

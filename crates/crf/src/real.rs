@@ -34,6 +34,14 @@ pub trait Real:
     /// the compiler vectorises (relative error below 3e-7, about 2 ulp; `f32::exp` is a libm call per value and was a fifth of
     /// the inference time); f64 uses `exp` itself, so gradient checks are exact.
     fn exp_nonpositive(self) -> Self;
+    /// Softmax of `row` in place, with the maximum subtracted for stability (f32: eight lanes at a time).
+    fn softmax(row: &mut [Self]);
+    /// Σ values (f32: in eight lanes).
+    fn sum(values: &[Self]) -> Self;
+    /// The values as f32 when that is the type (inference then takes the vectorised f32 path).
+    fn as_f32(values: &[Self]) -> Option<&[f32]>;
+    /// [`Real::as_f32`], mutable.
+    fn as_f32_mut(values: &mut [Self]) -> Option<&mut [f32]>;
     /// Square root.
     fn sqrt(self) -> Self;
     /// Whether finite.
@@ -41,7 +49,7 @@ pub trait Real:
 }
 
 macro_rules! impl_real {
-    ($t:ty, $exp_nonpositive:path) => {
+    ($t:ty, $exp_nonpositive:path, $softmax:path, $sum:path, $as_f32:expr, $as_f32_mut:expr) => {
         impl Real for $t {
             const ZERO: Self = 0.0;
             const ONE: Self = 1.0;
@@ -65,6 +73,22 @@ macro_rules! impl_real {
             fn exp_nonpositive(self) -> Self {
                 $exp_nonpositive(self)
             }
+            #[inline(always)]
+            fn softmax(row: &mut [Self]) {
+                $softmax(row)
+            }
+            #[inline(always)]
+            fn sum(values: &[Self]) -> Self {
+                $sum(values)
+            }
+            #[inline(always)]
+            fn as_f32(values: &[Self]) -> Option<&[f32]> {
+                $as_f32(values)
+            }
+            #[inline(always)]
+            fn as_f32_mut(values: &mut [Self]) -> Option<&mut [f32]> {
+                $as_f32_mut(values)
+            }
             #[inline]
             fn sqrt(self) -> Self {
                 <$t>::sqrt(self)
@@ -77,8 +101,24 @@ macro_rules! impl_real {
     };
 }
 
-impl_real!(f32, exp_f32_nonpositive);
-impl_real!(f64, f64::exp);
+impl_real!(f32, exp_f32_nonpositive, crate::simd::softmax, crate::simd::sum, Some, Some);
+impl_real!(f64, f64::exp, softmax_scalar, sum_scalar, |_| None, |_| None);
+
+/// Softmax in place, one value at a time (f64: the gradient checks' exact reference).
+#[inline]
+fn softmax_scalar<T: Real>(row: &mut [T]) {
+    let max = row.iter().fold(row[0], |m, &v| if v > m { v } else { m });
+    for v in row.iter_mut() {
+        *v = (*v - max).exp_nonpositive();
+    }
+    let inv = T::ONE / sum_scalar(row);
+    row.iter_mut().for_each(|v| *v = *v * inv);
+}
+
+#[inline]
+fn sum_scalar<T: Real>(values: &[T]) -> T {
+    values.iter().fold(T::ZERO, |s, &v| s + v)
+}
 
 /// e^x for x ≤ 0 by range reduction x = k ln 2 + r, |r| ≤ ln 2 / 2, and a degree-6 polynomial for e^r. Written
 /// without casts or NaN-aware min/max so that the compiler vectorises loops over it: k is rounded by adding

@@ -218,3 +218,39 @@ fn a_step_with_learned_matrices_equals_its_definition() {
         }
     }
 }
+
+#[test]
+fn f32_inference_equals_the_f64_reference_for_any_class_count() {
+    // f32 runs the vectorised step (classes padded to whole eight-lane vectors, up to 32 classes), f64 the generic
+    // one: the same marginals to f32 precision, for class counts around the vector boundaries, Potts and learned
+    // matrices, with and without self messages. 64 × 48 pixels: several pixel blocks, and a tail of the last one.
+    let (rgb, _, w, h) = two_regions();
+    for l in [1usize, 2, 7, 8, 9, 23, 32, 33] {
+        let r = noise(31, 3 * l * l);
+        let full = |k: usize, scale: f64| {
+            ClassMatrix::new(l, (0..l * l).map(|i| scale * (r[k * l * l + i] - 0.3)).collect()).unwrap()
+        };
+        let unary: Vec<f64> = noise(32, w * h * l).iter().map(|v| 3.0 * v).collect();
+        let unary32: Vec<f32> = unary.iter().map(|&v| v as f32).collect();
+        for (learned, exclude_self) in [(false, false), (true, true), (false, true)] {
+            let config = DenseCrfConfig { exclude_self, ..Default::default() };
+            let [smooth, appearance] = config.kernels(&rgb, w, h, None).unwrap();
+            let (w1, w2, mu) = if learned {
+                (full(0, 2.0), full(1, 3.0), full(2, 1.5))
+            } else {
+                (
+                    ClassMatrix::scaled_identity(l, 3.0),
+                    ClassMatrix::scaled_identity(l, 10.0),
+                    ClassMatrix::potts(l, 1.0),
+                )
+            };
+            let terms =
+                vec![PairwiseTerm { kernel: smooth, weight: w1 }, PairwiseTerm { kernel: appearance, weight: w2 }];
+            let crf = DenseCrf::new(l, terms, mu).unwrap();
+            let reference = crf.marginals(&unary, 5).unwrap();
+            let ours = crf.marginals(&unary32, 5).unwrap();
+            let worst = ours.iter().zip(&reference).map(|(&a, &b)| (a as f64 - b).abs()).fold(0.0, f64::max);
+            assert!(worst < 2e-5, "L = {l}, learned = {learned}, exclude_self = {exclude_self}: max |ΔQ| {worst:e}");
+        }
+    }
+}
