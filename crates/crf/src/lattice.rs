@@ -673,11 +673,10 @@ fn simplex<const D: usize, const W: usize>(
     for i in 0..d {
         let di = elevated[i] - rem0[i];
         for j in i + 1..=d {
-            if di < elevated[j] - rem0[j] {
-                rank[i] += 1;
-            } else {
-                rank[j] += 1;
-            }
+            // Without branches: the comparisons are data-dependent and mispredicted half the time.
+            let below = (di < elevated[j] - rem0[j]) as i32;
+            rank[i] += below;
+            rank[j] += 1 - below;
         }
     }
     // Bring the point back onto the plane when the rounding left it off.
@@ -710,9 +709,10 @@ fn simplex<const D: usize, const W: usize>(
         let mut words = [0u64; W];
         for i in 0..d {
             // The canonical simplex's vertex `remainder`, permuted by rank.
-            let r = rank[i] as usize;
-            let offset = if r <= d - remainder { remainder as f32 } else { remainder as f32 - (d as f32 + 1.0) };
-            let coordinate = (rem0[i] + offset) as i16;
+            // Minus d + 1 where the rank exceeds d − remainder, in integer arithmetic: as a comparison the compiler
+            // made it a branch, mispredicted on most pixels (40% of the construction's mispredictions).
+            let wraps = ((d - remainder) as i32 - rank[i]) >> 31;
+            let coordinate = (rem0[i] as i32 + remainder as i32 + wraps * (d as i32 + 1)) as i16;
             words[i / 4] |= (coordinate as u16 as u64) << (16 * (i % 4));
         }
         keys[remainder] = Key(words);

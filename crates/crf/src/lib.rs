@@ -212,15 +212,5 @@ pub fn interleaved_to_planar<T: Copy + Default + Send + Sync>(interleaved: &[T],
 
 /// Mean-field inference on planar energies `unary` (L × n, −log p): returns Q planar (L × n) and the argmax labels.
 pub fn infer(crf: &DenseCrf, unary_planar: &[f32], iterations: usize) -> Result<(Vec<f32>, Vec<i32>), CrfError> {
-    let l = crf.classes();
-    let unary = planar_to_interleaved(unary_planar, l);
-    let q = crf.marginals(&unary, iterations)?;
-    let labels = q
-        .par_chunks(l)
-        .map(|row| {
-            row.iter().enumerate().fold((0usize, f32::NEG_INFINITY), |b, (i, &v)| if v > b.1 { (i, v) } else { b }).0
-                as i32
-        })
-        .collect();
-    Ok((interleaved_to_planar(&q, l), labels))
+    crf.infer_planar(unary_planar, iterations)
 }

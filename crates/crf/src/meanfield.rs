@@ -10,13 +10,14 @@
 
 use rayon::prelude::*;
 
-use wide::f32x8;
-
 use crate::kernel::{Kernel, KernelWorkspace};
 use crate::lattice::PaddedWorkspace;
 use crate::real::Real;
-use crate::simd::{self, Row};
+use crate::simd;
 use crate::CrfError;
+
+mod padded;
+use padded::{Energies, Marginals};
 
 /// An L×L class matrix, with the structure that allows O(L) application recognised once.
 #[derive(Debug, Clone, PartialEq)]
@@ -306,18 +307,63 @@ impl DenseCrf {
         Ok(q)
     }
 
+    /// Mean-field inference from planar f32 energies (L × n, the layout of [`crate::infer`]): the marginals after
+    /// `iterations` steps, planar, and each pixel's most probable label. Up to 32 classes the steps read the planar
+    /// energies and the last one writes planar marginals and labels directly (no interleaved copies).
+    pub fn infer_planar(&self, unary: &[f32], iterations: usize) -> Result<(Vec<f32>, Vec<i32>), CrfError> {
+        self.check_unary(unary)?;
+        let l = self.classes;
+        let n = unary.len() / l;
+        if l > 32 {
+            let q = self.marginals(&crate::planar_to_interleaved(unary, l), iterations)?;
+            let labels = q.par_chunks(l).map(simd::argmax).collect();
+            return Ok((crate::interleaved_to_planar(&q, l), labels));
+        }
+        let mut padded = Vec::new();
+        let (mut q_planar, mut labels) = (vec![0f32; unary.len()], vec![0i32; n]);
+        let mut step =
+            |q: Option<&[f32]>, out: Marginals<'_>| self.padded_step(Energies::Planar(unary), q, out, &mut padded);
+        if iterations == 0 {
+            step(None, Marginals::Planar { q: &mut q_planar, labels: &mut labels });
+            return Ok((q_planar, labels));
+        }
+        let mut q = vec![0f32; unary.len()];
+        step(None, Marginals::Interleaved(&mut q));
+        let mut next = vec![0f32; if iterations > 1 { unary.len() } else { 0 }];
+        for _ in 1..iterations {
+            step(Some(&q), Marginals::Interleaved(&mut next));
+            std::mem::swap(&mut q, &mut next);
+        }
+        step(Some(&q), Marginals::Planar { q: &mut q_planar, labels: &mut labels });
+        Ok((q_planar, labels))
+    }
+
+    /// [`DenseCrf::step_padded`] with the vector count for the classes; false (nothing done) above 32 classes.
+    fn padded_step(
+        &self,
+        unary: Energies<'_>,
+        q: Option<&[f32]>,
+        out: Marginals<'_>,
+        workspaces: &mut Vec<PaddedWorkspace>,
+    ) -> bool {
+        match self.classes.div_ceil(8) {
+            1 => self.step_padded::<1>(unary, q, out, workspaces),
+            2 => self.step_padded::<2>(unary, q, out, workspaces),
+            3 => self.step_padded::<3>(unary, q, out, workspaces),
+            4 => self.step_padded::<4>(unary, q, out, workspaces),
+            _ => return false,
+        }
+        true
+    }
+
     /// One mean-field step from `q` into `next`: message passing, then one fused pass per pixel for weighting,
     /// compatibility, unary and softmax.
     fn step<T: Real>(&self, unary: &[T], q: &[T], next: &mut [T], state: &mut IterationState<T>) {
         let l = self.classes;
         if let (Some(unary), Some(q), Some(next)) = (T::as_f32(unary), T::as_f32(q), T::as_f32_mut(next)) {
-            let padded = &mut state.padded;
-            match l.div_ceil(8) {
-                1 => return self.step_padded::<1>(unary, q, next, padded),
-                2 => return self.step_padded::<2>(unary, q, next, padded),
-                3 => return self.step_padded::<3>(unary, q, next, padded),
-                4 => return self.step_padded::<4>(unary, q, next, padded),
-                _ => {}
+            let (unary, next) = (Energies::Interleaved(unary), Marginals::Interleaved(next));
+            if self.padded_step(unary, Some(q), next, &mut state.padded) {
+                return;
             }
         }
         // Splat and blur each kernel; the slices happen below, pixel by pixel, where the messages are consumed.
@@ -355,106 +401,6 @@ impl DenseCrf {
             }
             _ => pixels.for_each_init(|| vec![T::ZERO; 2 * l], |s, (i, z)| self.update_pixel::<T, 0>(&update, i, z, s)),
         }
-    }
-
-    /// [`DenseCrf::step`] in f32 for at most 8 `V` classes, each pixel's values in `V` whole vectors (padding lanes
-    /// zero): the same operations as the generic step, with fused multiply-adds and lane-parallel reductions.
-    fn step_padded<const V: usize>(
-        &self,
-        unary: &[f32],
-        q: &[f32],
-        next: &mut [f32],
-        workspaces: &mut Vec<PaddedWorkspace>,
-    ) {
-        let l = self.classes;
-        let tail = simd::tail_mask::<V>(l);
-        workspaces.resize_with(self.terms.len(), PaddedWorkspace::default);
-        for (term, workspace) in self.terms.iter().zip(workspaces.iter_mut()) {
-            term.kernel.prepare_padded::<V>(q, l, tail, workspace);
-        }
-        let workspaces = &workspaces[..];
-        let scalar_weights: Option<Vec<f32>> = self
-            .terms
-            .iter()
-            .map(|t| match t.weight.structure {
-                Structure::Scaled(w) => Some(w as f32),
-                _ => None,
-            })
-            .collect();
-        let potts = match self.compatibility.structure {
-            Structure::Potts(a) => Some(a as f32),
-            _ => None,
-        };
-        // Otherwise the products μ W_k, each column as a padded row.
-        let combined: Vec<Vec<Row<V>>> = match (&scalar_weights, potts) {
-            (Some(_), Some(_)) => Vec::new(),
-            _ => self
-                .terms
-                .iter()
-                .map(|t| {
-                    let columns: Vec<f32> = column_major(&self.compatibility.times(&t.weight), l);
-                    columns.chunks_exact(l).map(|c| simd::load_row_masked::<V>(c, 0, tail)).collect()
-                })
-                .collect(),
-        };
-        // Pixels in blocks, in order within a block: each row is stored as whole vectors that run into the next
-        // pixel's row, which is written right after (the block's last row is stored exactly).
-        const BLOCK: usize = 256;
-        let z_row = |i: usize| -> Row<V> {
-            let q_i = || simd::load_row_masked::<V>(q, i * l, tail);
-            let u_i = simd::load_row::<V>(unary, i * l);
-            let terms = self.terms.iter().zip(workspaces);
-            let mut z = [f32x8::ZERO; V];
-            match (&scalar_weights, potts) {
-                (Some(w), Some(a)) => {
-                    let mut p = [f32x8::ZERO; V];
-                    for ((term, workspace), &w_k) in terms.zip(w) {
-                        simd::axpy_row(&mut p, w_k, &term.kernel.message_padded::<V>(workspace, i, q_i));
-                    }
-                    // Z = −U − a (Σ_j P_j − P).
-                    let (sum, a) = (f32x8::splat(simd::row_sum(&p)), f32x8::splat(a));
-                    for ((zv, &pv), &uv) in z.iter_mut().zip(&p).zip(&u_i) {
-                        *zv = (pv - sum).mul_sub(a, uv);
-                    }
-                }
-                _ => {
-                    for (zv, &uv) in z.iter_mut().zip(&u_i) {
-                        *zv = -uv;
-                    }
-                    for ((term, workspace), columns) in terms.zip(&combined) {
-                        let message = term.kernel.message_padded::<V>(workspace, i, q_i);
-                        let mut values = [0f32; 32];
-                        for (k, v) in message.iter().enumerate() {
-                            values[8 * k..8 * k + 8].copy_from_slice(&v.to_array());
-                        }
-                        for (column, &mj) in columns.iter().zip(&values) {
-                            let mj = f32x8::splat(mj);
-                            for (zv, &c) in z.iter_mut().zip(column) {
-                                *zv = mj.mul_neg_add(c, *zv);
-                            }
-                        }
-                    }
-                }
-            }
-            z
-        };
-        next.par_chunks_mut(l * BLOCK).enumerate().for_each(|(b, out)| {
-            let count = out.len() / l;
-            let mut k = 0;
-            while k + 8 <= count {
-                let mut rows: [Row<V>; 8] = std::array::from_fn(|r| z_row(b * BLOCK + k + r));
-                simd::softmax_rows8(&mut rows, tail);
-                for (r, z) in rows.iter().enumerate() {
-                    simd::store_row(out, (k + r) * l, l, z, k + r + 1 < count);
-                }
-                k += 8;
-            }
-            for k in k..count {
-                let mut z = z_row(b * BLOCK + k);
-                simd::softmax_row(&mut z, tail);
-                simd::store_row(out, k * l, l, &z, k + 1 < count);
-            }
-        });
     }
 
     /// Pixel i of a mean-field step: its messages, weighting, compatibility, unary and softmax, into `z_i`.

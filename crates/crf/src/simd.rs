@@ -175,44 +175,61 @@ pub(crate) fn softmax_row<const V: usize>(row: &mut Row<V>, tail: f32x8) {
     }
 }
 
-/// [`softmax_row`] of eight rows at once, transposed so that each lane holds one row: the maximum and the sum
-/// are then lane-wise operations over the classes instead of reductions across lanes, whose dependent shuffles
-/// made the per-row softmax latency-bound.
+/// Eight pixels' rows transposed: `columns[k][j]` holds class `8k + j` of the eight pixels, one per lane. The
+/// softmax and the argmax then run lane-wise over the classes instead of as reductions across lanes (whose
+/// dependent shuffles made the per-row softmax latency-bound), and planar images are read and written whole
+/// vectors at a time.
+pub(crate) type Columns<const V: usize> = [[f32x8; LANES]; V];
+
+/// Rows → columns.
 #[inline(always)]
-pub(crate) fn softmax_rows8<const V: usize>(rows: &mut [Row<V>; LANES], tail: f32x8) {
-    let neg_inf = f32x8::splat(f32::NEG_INFINITY);
-    let mut columns = [[f32x8::ZERO; LANES]; V];
-    for (k, column) in columns.iter_mut().enumerate() {
-        let block: [f32x8; LANES] = std::array::from_fn(|r| rows[r][k]);
-        *column = f32x8::transpose(block);
+pub(crate) fn transpose_rows<const V: usize>(rows: &[Row<V>; LANES]) -> Columns<V> {
+    std::array::from_fn(|k| f32x8::transpose(std::array::from_fn(|r| rows[r][k])))
+}
+
+/// Columns → rows.
+#[inline(always)]
+pub(crate) fn transpose_columns<const V: usize>(columns: &Columns<V>) -> [Row<V>; LANES] {
+    let blocks: [[f32x8; LANES]; V] = std::array::from_fn(|k| f32x8::transpose(columns[k]));
+    std::array::from_fn(|r| std::array::from_fn(|k| blocks[k][r]))
+}
+
+/// Softmax of each lane over the first `classes` columns, in place (the padding columns come out zero).
+#[inline(always)]
+pub(crate) fn softmax_columns<const V: usize>(columns: &mut Columns<V>, classes: usize) {
+    let kept = classes - LANES * (V - 1);
+    let mut max = f32x8::splat(f32::NEG_INFINITY);
+    for c in columns.iter().flatten().take(classes) {
+        max = max.fast_max(*c);
     }
-    // Padding classes (lanes of the last vector past the class count) are rows of the last column block.
-    let kept = tail.to_bitmask().count_ones() as usize;
-    for c in &mut columns[V - 1][kept..] {
-        *c = neg_inf;
+    let mut sum = f32x8::ZERO;
+    for c in columns.iter_mut().flatten().take(classes) {
+        *c = exp_nonpositive(*c - max);
+        sum += *c;
     }
-    let mut max = neg_inf;
-    for column in &columns {
-        for &c in column {
-            max = max.fast_max(c);
-        }
-    }
-    for column in columns.iter_mut() {
-        for c in column.iter_mut() {
-            *c = exp_nonpositive(*c - max);
-        }
-    }
-    for c in &mut columns[V - 1][kept..] {
-        *c = f32x8::ZERO;
-    }
-    let sum = columns.iter().flatten().fold(f32x8::ZERO, |s, &c| s + c);
+    columns[V - 1][kept..].fill(f32x8::ZERO);
     let inv = f32x8::ONE / sum;
-    for (k, column) in columns.iter().enumerate() {
-        let back = f32x8::transpose(column.map(|c| c * inv));
-        for (r, v) in back.into_iter().enumerate() {
-            rows[r][k] = v;
-        }
+    for c in columns.iter_mut().flatten().take(classes) {
+        *c *= inv;
     }
+}
+
+/// The first class of maximal value in each lane over the first `classes` columns.
+#[inline(always)]
+pub(crate) fn argmax_columns<const V: usize>(columns: &Columns<V>, classes: usize) -> [i32; LANES] {
+    let (mut best, mut index) = (columns[0][0], f32x8::ZERO);
+    for (c, &v) in columns.iter().flatten().enumerate().take(classes).skip(1) {
+        let greater = v.simd_gt(best);
+        best = greater.bitselect(v, best);
+        index = greater.bitselect(f32x8::splat(c as f32), index);
+    }
+    index.to_array().map(|c| c as i32)
+}
+
+/// The first index of the maximum of `values`.
+#[inline(always)]
+pub(crate) fn argmax(values: &[f32]) -> i32 {
+    values.iter().enumerate().fold((0, f32::NEG_INFINITY), |b, (i, &v)| if v > b.1 { (i, v) } else { b }).0 as i32
 }
 
 #[cfg(test)]

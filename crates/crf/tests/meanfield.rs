@@ -251,6 +251,22 @@ fn f32_inference_equals_the_f64_reference_for_any_class_count() {
             let ours = crf.marginals(&unary32, 5).unwrap();
             let worst = ours.iter().zip(&reference).map(|(&a, &b)| (a as f64 - b).abs()).fold(0.0, f64::max);
             assert!(worst < 2e-5, "L = {l}, learned = {learned}, exclude_self = {exclude_self}: max |ΔQ| {worst:e}");
+            // Planar in and out (`infer`'s layout, which the f32 steps read and write directly) gives the same
+            // marginals and their argmax, also for zero and one iterations.
+            let n = w * h;
+            let planar = matfusion_crf::interleaved_to_planar(&unary32, l);
+            for iterations in [0, 1, 5] {
+                let (q_planar, labels) = crf.infer_planar(&planar, iterations).unwrap();
+                let q = crf.marginals(&unary32, iterations).unwrap();
+                for i in 0..n {
+                    let row = &q[i * l..(i + 1) * l];
+                    for c in 0..l {
+                        assert!((q_planar[c * n + i] - row[c]).abs() < 1e-6, "L = {l}, {iterations} iterations");
+                    }
+                    let best = row.iter().enumerate().fold(0, |b, (c, &v)| if v > row[b] { c } else { b });
+                    assert_eq!(labels[i] as usize, best, "L = {l}, {iterations} iterations, pixel {i}");
+                }
+            }
         }
     }
 }

@@ -1,0 +1,235 @@
+//! The mean-field step in f32 for at most 32 classes, each pixel's values in `V` whole eight-lane vectors
+//! (padding lanes zero): the operations of the generic step with fused multiply-adds, and the softmax of eight
+//! pixels at a time with one pixel per lane. The energies may be planar (the public `[class][pixel]` layout, read
+//! eight pixels per vector in that transposed form) and the last step may write planar marginals and labels
+//! directly, so inference needs no interleaved copies of U and Q.
+
+use rayon::prelude::*;
+use wide::f32x8;
+
+use super::{column_major, DenseCrf, Structure};
+use crate::lattice::PaddedWorkspace;
+use crate::simd::{self, Row};
+
+/// The unary energies −log p of a step.
+#[derive(Clone, Copy)]
+pub(super) enum Energies<'a> {
+    /// n × L, pixel-major.
+    Interleaved(&'a [f32]),
+    /// L × n, class-major.
+    Planar(&'a [f32]),
+}
+
+/// Where a step writes its marginals.
+pub(super) enum Marginals<'a> {
+    /// n × L, pixel-major (the next step's input).
+    Interleaved(&'a mut [f32]),
+    /// L × n, class-major, with each pixel's most probable label.
+    Planar { q: &'a mut [f32], labels: &'a mut [i32] },
+}
+
+/// Pixels per parallel task.
+const BLOCK: usize = 256;
+
+/// One block's share of the output.
+enum BlockOut<'a> {
+    Rows(&'a mut [f32]),
+    Planes(Vec<&'a mut [f32]>, &'a mut [i32]),
+}
+
+/// What every pixel's update needs from the step.
+struct Step<'a, const V: usize> {
+    crf: &'a DenseCrf,
+    /// The previous marginals (none for Q⁰ = softmax(−U)).
+    q: Option<&'a [f32]>,
+    workspaces: &'a [PaddedWorkspace],
+    scalar_weights: Option<Vec<f32>>,
+    potts: Option<f32>,
+    /// Otherwise the products μ W_k, each column as a padded row.
+    combined: Vec<Vec<Row<V>>>,
+    tail: f32x8,
+}
+
+impl DenseCrf {
+    /// One mean-field step from `q` (none: the initial `Q⁰ = softmax(−U)`) into `out`, for at most 8 `V` classes.
+    pub(super) fn step_padded<const V: usize>(
+        &self,
+        unary: Energies<'_>,
+        q: Option<&[f32]>,
+        out: Marginals<'_>,
+        workspaces: &mut Vec<PaddedWorkspace>,
+    ) {
+        let l = self.classes;
+        let n = match unary {
+            Energies::Interleaved(u) | Energies::Planar(u) => u.len() / l,
+        };
+        let tail = simd::tail_mask::<V>(l);
+        workspaces.resize_with(self.terms.len(), PaddedWorkspace::default);
+        if let Some(q) = q {
+            for (term, workspace) in self.terms.iter().zip(workspaces.iter_mut()) {
+                term.kernel.prepare_padded::<V>(q, l, tail, workspace);
+            }
+        }
+        let scalar_weights: Option<Vec<f32>> = self
+            .terms
+            .iter()
+            .map(|t| match t.weight.structure {
+                Structure::Scaled(w) => Some(w as f32),
+                _ => None,
+            })
+            .collect();
+        let potts = match self.compatibility.structure {
+            Structure::Potts(a) => Some(a as f32),
+            _ => None,
+        };
+        let combined = match (&scalar_weights, potts) {
+            (Some(_), Some(_)) => Vec::new(),
+            _ => self
+                .terms
+                .iter()
+                .map(|t| {
+                    let columns: Vec<f32> = column_major(&self.compatibility.times(&t.weight), l);
+                    columns.chunks_exact(l).map(|c| simd::load_row_masked::<V>(c, 0, tail)).collect()
+                })
+                .collect(),
+        };
+        let step = Step { crf: self, q, workspaces, scalar_weights, potts, combined, tail };
+        split_blocks(out, l, n).into_par_iter().enumerate().for_each(|(b, block)| step.block(b, n, unary, block));
+    }
+}
+
+/// The output divided into the blocks' disjoint parts.
+fn split_blocks(out: Marginals<'_>, l: usize, n: usize) -> Vec<BlockOut<'_>> {
+    match out {
+        Marginals::Interleaved(rows) => rows.chunks_mut(l * BLOCK).map(BlockOut::Rows).collect(),
+        Marginals::Planar { q, labels } => {
+            let mut blocks: Vec<Vec<&mut [f32]>> = (0..n.div_ceil(BLOCK)).map(|_| Vec::with_capacity(l)).collect();
+            for plane in q.chunks_mut(n) {
+                for (b, piece) in plane.chunks_mut(BLOCK).enumerate() {
+                    blocks[b].push(piece);
+                }
+            }
+            blocks
+                .into_iter()
+                .zip(labels.chunks_mut(BLOCK))
+                .map(|(planes, labels)| BlockOut::Planes(planes, labels))
+                .collect()
+        }
+    }
+}
+
+impl<const V: usize> Step<'_, V> {
+    /// The pairwise part of pixel i's update, `Z_i + U_i`: `−μ Σ_k W_k M_k` (Potts: `a (P_i − Σ_j P_ij)`).
+    #[inline(always)]
+    fn pairwise(&self, i: usize) -> Row<V> {
+        let mut z = [f32x8::ZERO; V];
+        let Some(q) = self.q else { return z };
+        let l = self.crf.classes;
+        let q_i = || simd::load_row_masked::<V>(q, i * l, self.tail);
+        let terms = self.crf.terms.iter().zip(self.workspaces);
+        match (&self.scalar_weights, self.potts) {
+            (Some(w), Some(a)) => {
+                let mut p = [f32x8::ZERO; V];
+                for ((term, workspace), &w_k) in terms.zip(w) {
+                    simd::axpy_row(&mut p, w_k, &term.kernel.message_padded::<V>(workspace, i, q_i));
+                }
+                let (sum, a) = (f32x8::splat(simd::row_sum(&p)), f32x8::splat(a));
+                for (zv, &pv) in z.iter_mut().zip(&p) {
+                    *zv = (pv - sum) * a;
+                }
+            }
+            _ => {
+                for ((term, workspace), columns) in terms.zip(&self.combined) {
+                    let message = flatten(&term.kernel.message_padded::<V>(workspace, i, q_i));
+                    for (column, &mj) in columns.iter().zip(&message) {
+                        let mj = f32x8::splat(mj);
+                        for (zv, &c) in z.iter_mut().zip(column) {
+                            *zv = mj.mul_neg_add(c, *zv);
+                        }
+                    }
+                }
+            }
+        }
+        z
+    }
+
+    /// The pixels of block b: eight at a time transposed (one pixel per lane), the rest row by row.
+    fn block(&self, b: usize, n: usize, unary: Energies<'_>, mut out: BlockOut<'_>) {
+        let l = self.crf.classes;
+        let first = b * BLOCK;
+        let count = BLOCK.min(n - first);
+        let mut k = 0;
+        while k + 8 <= count {
+            let i0 = first + k;
+            let mut rows: [Row<V>; 8] = std::array::from_fn(|r| self.pairwise(i0 + r));
+            if let Energies::Interleaved(u) = unary {
+                for (r, row) in rows.iter_mut().enumerate() {
+                    for (z, &uv) in row.iter_mut().zip(&simd::load_row::<V>(u, (i0 + r) * l)) {
+                        *z -= uv;
+                    }
+                }
+            }
+            let mut columns = simd::transpose_rows(&rows);
+            if let Energies::Planar(u) = unary {
+                for (c, z) in columns.iter_mut().flatten().enumerate().take(l) {
+                    *z -= simd::load_row::<1>(u, c * n + i0)[0];
+                }
+            }
+            simd::softmax_columns(&mut columns, l);
+            match &mut out {
+                BlockOut::Rows(o) => {
+                    // Whole-vector stores run into the next pixel's row, which is written right after; the block's
+                    // last row is stored exactly.
+                    for (r, z) in simd::transpose_columns(&columns).iter().enumerate() {
+                        simd::store_row(o, (k + r) * l, l, z, k + r + 1 < count);
+                    }
+                }
+                BlockOut::Planes(planes, labels) => {
+                    for (plane, z) in planes.iter_mut().zip(columns.iter().flatten()) {
+                        plane[k..k + 8].copy_from_slice(&z.to_array());
+                    }
+                    labels[k..k + 8].copy_from_slice(&simd::argmax_columns(&columns, l));
+                }
+            }
+            k += 8;
+        }
+        for k in k..count {
+            let i = first + k;
+            let mut z = self.pairwise(i);
+            let u_i = match unary {
+                Energies::Interleaved(u) => simd::load_row::<V>(u, i * l),
+                Energies::Planar(u) => {
+                    let mut values = [0f32; 32];
+                    for (c, v) in values.iter_mut().enumerate().take(l) {
+                        *v = u[c * n + i];
+                    }
+                    simd::load_row::<V>(&values, 0)
+                }
+            };
+            for (zv, &uv) in z.iter_mut().zip(&u_i) {
+                *zv -= uv;
+            }
+            simd::softmax_row(&mut z, self.tail);
+            match &mut out {
+                BlockOut::Rows(o) => simd::store_row(o, k * l, l, &z, k + 1 < count),
+                BlockOut::Planes(planes, labels) => {
+                    let values = flatten(&z);
+                    for (plane, &v) in planes.iter_mut().zip(&values) {
+                        plane[k] = v;
+                    }
+                    labels[k] = simd::argmax(&values[..l]);
+                }
+            }
+        }
+    }
+}
+
+/// A row's lanes in order (up to 32 values).
+#[inline(always)]
+fn flatten<const V: usize>(row: &Row<V>) -> [f32; 32] {
+    let mut values = [0f32; 32];
+    for (k, v) in row.iter().enumerate() {
+        values[8 * k..8 * k + 8].copy_from_slice(&v.to_array());
+    }
+    values
+}
