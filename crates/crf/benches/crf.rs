@@ -152,7 +152,9 @@ fn main() {
         println!("{tag}_gauss_lattice_points: {}", gauss.lattice().lattice_points());
         println!("{tag}_bilateral_filter_ms: {:.1}", median_ms(|| drop(bilateral.apply(&q, labels, false)), reps));
         println!("{tag}_gauss_filter_ms: {:.1}", median_ms(|| drop(gauss.apply(&q, labels, false)), reps));
-        // The filters' first two phases alone (the rest of `*_filter_ms` is the slice into a message image).
+        // The filters' first two phases alone (the rest of `*_filter_ms` is the slice into a message image). Both
+        // are the generic filter's (the public filter API, f64, more than 32 classes); f32 inference uses the padded
+        // rows of `lattice/padded.rs`.
         for (name, kernel) in [("bilateral", &bilateral), ("gauss", &gauss)] {
             let mut workspace = KernelWorkspace::default();
             let ms = median_ms(|| kernel.prepare(&q, labels, &mut workspace), reps);
