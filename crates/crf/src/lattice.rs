@@ -445,18 +445,7 @@ impl Lattice {
         workspace.a.resize(m * c, T::ZERO);
         workspace.b.resize(m * c, T::ZERO);
         let (mut values, mut next) = (std::mem::take(&mut workspace.a), std::mem::take(&mut workspace.b));
-        {
-            let partial = &workspace.partial;
-            values.par_chunks_mut(4096).enumerate().for_each(|(k, v)| {
-                let (offset, len) = (k * 4096, v.len());
-                v.copy_from_slice(&partial[0][offset..offset + len]);
-                for other in &partial[1..] {
-                    for (a, &b) in v.iter_mut().zip(&other[offset..offset + len]) {
-                        *a += b;
-                    }
-                }
-            });
-        }
+        sum_partials(&mut values, &workspace.partial);
         let half = T::from_f64(0.5);
         for step in 0..=d {
             let j = if reverse { d - step } else { step };
@@ -564,6 +553,19 @@ impl<T> Workspace<T> {
     pub fn filtered(&self, channels: usize) -> Filtered<'_, T> {
         Filtered { values: &self.a, channels, alpha: self.alpha }
     }
+}
+
+/// `values = Σ partial` (the threads' splat buffers, each as long as `values`), in parallel blocks.
+fn sum_partials<E: Copy + Send + Sync + std::ops::AddAssign>(values: &mut [E], partial: &[Vec<E>]) {
+    values.par_chunks_mut(4096).enumerate().for_each(|(k, v)| {
+        let (offset, len) = (k * 4096, v.len());
+        v.copy_from_slice(&partial[0][offset..offset + len]);
+        for other in &partial[1..] {
+            for (a, &b) in v.iter_mut().zip(&other[offset..offset + len]) {
+                *a += b;
+            }
+        }
+    });
 }
 
 /// `out += w · x` for `C` values (0: as many as `out` has). With `C` fixed, `x` is copied to a local first: the

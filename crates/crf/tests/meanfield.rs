@@ -185,32 +185,34 @@ fn explicit_step(crf: &DenseCrf, unary: &[f64]) -> Vec<f64> {
     q1
 }
 
+/// A CRF over the two-regions image with `config`'s kernels and, when `learned`, random full L×L weights and
+/// compatibility (seeded by `seed`), else Potts with scalar weights 3 and 10.
+fn crf_with_matrices(config: &DenseCrfConfig, l: usize, learned: bool, seed: u64) -> DenseCrf {
+    let (rgb, _, w, h) = two_regions();
+    let r = noise(seed, 3 * l * l);
+    let full = |k: usize, scale: f64| {
+        ClassMatrix::new(l, (0..l * l).map(|i| scale * (r[k * l * l + i] - 0.3)).collect()).unwrap()
+    };
+    let [smooth, appearance] = config.kernels(&rgb, w, h, None).unwrap();
+    let (w1, w2, mu) = if learned {
+        (full(0, 2.0), full(1, 3.0), full(2, 1.5))
+    } else {
+        (ClassMatrix::scaled_identity(l, 3.0), ClassMatrix::scaled_identity(l, 10.0), ClassMatrix::potts(l, 1.0))
+    };
+    let terms = vec![PairwiseTerm { kernel: smooth, weight: w1 }, PairwiseTerm { kernel: appearance, weight: w2 }];
+    DenseCrf::new(l, terms, mu).unwrap()
+}
+
 #[test]
 fn a_step_with_learned_matrices_equals_its_definition() {
     // 23 classes (the MINC count, which has its own unrolled code path) and 5 (the general one), Potts and full.
     for l in [23usize, 5] {
-        let (rgb, _, w, h) = two_regions();
-        let r = noise(21, 3 * l * l);
-        let full = |k: usize, scale: f64| {
-            ClassMatrix::new(l, (0..l * l).map(|i| scale * (r[k * l * l + i] - 0.3)).collect()).unwrap()
-        };
+        let (_, _, w, h) = two_regions();
         let unary: Vec<f64> = noise(22, w * h * l).iter().map(|v| 3.0 * v).collect();
         let config =
             DenseCrfConfig { exclude_self: true, normalization: Normalization::DivideByOnes, ..Default::default() };
         for learned in [true, false] {
-            let [smooth, appearance] = config.kernels(&rgb, w, h, None).unwrap();
-            let (w1, w2, mu) = if learned {
-                (full(0, 2.0), full(1, 3.0), full(2, 1.5))
-            } else {
-                (
-                    ClassMatrix::scaled_identity(l, 3.0),
-                    ClassMatrix::scaled_identity(l, 10.0),
-                    ClassMatrix::potts(l, 1.0),
-                )
-            };
-            let terms =
-                vec![PairwiseTerm { kernel: smooth, weight: w1 }, PairwiseTerm { kernel: appearance, weight: w2 }];
-            let crf = DenseCrf::new(l, terms, mu).unwrap();
+            let crf = crf_with_matrices(&config, l, learned, 21);
             let ours = crf.forward(&unary, 1).unwrap();
             let expected = explicit_step(&crf, &unary);
             let worst = ours.last().iter().zip(&expected).map(|(a, b)| (a - b).abs()).fold(0.0, f64::max);
@@ -224,29 +226,12 @@ fn f32_inference_equals_the_f64_reference_for_any_class_count() {
     // f32 runs the vectorised step (classes padded to whole eight-lane vectors, up to 32 classes), f64 the generic
     // one: the same marginals to f32 precision, for class counts around the vector boundaries, Potts and learned
     // matrices, with and without self messages. 64 × 48 pixels: several pixel blocks, and a tail of the last one.
-    let (rgb, _, w, h) = two_regions();
+    let (_, _, w, h) = two_regions();
     for l in [1usize, 2, 7, 8, 9, 23, 32, 33] {
-        let r = noise(31, 3 * l * l);
-        let full = |k: usize, scale: f64| {
-            ClassMatrix::new(l, (0..l * l).map(|i| scale * (r[k * l * l + i] - 0.3)).collect()).unwrap()
-        };
         let unary: Vec<f64> = noise(32, w * h * l).iter().map(|v| 3.0 * v).collect();
         let unary32: Vec<f32> = unary.iter().map(|&v| v as f32).collect();
         for (learned, exclude_self) in [(false, false), (true, true), (false, true)] {
-            let config = DenseCrfConfig { exclude_self, ..Default::default() };
-            let [smooth, appearance] = config.kernels(&rgb, w, h, None).unwrap();
-            let (w1, w2, mu) = if learned {
-                (full(0, 2.0), full(1, 3.0), full(2, 1.5))
-            } else {
-                (
-                    ClassMatrix::scaled_identity(l, 3.0),
-                    ClassMatrix::scaled_identity(l, 10.0),
-                    ClassMatrix::potts(l, 1.0),
-                )
-            };
-            let terms =
-                vec![PairwiseTerm { kernel: smooth, weight: w1 }, PairwiseTerm { kernel: appearance, weight: w2 }];
-            let crf = DenseCrf::new(l, terms, mu).unwrap();
+            let crf = crf_with_matrices(&DenseCrfConfig { exclude_self, ..Default::default() }, l, learned, 31);
             let reference = crf.marginals(&unary, 5).unwrap();
             let ours = crf.marginals(&unary32, 5).unwrap();
             let worst = ours.iter().zip(&reference).map(|(&a, &b)| (a as f64 - b).abs()).fold(0.0, f64::max);

@@ -6,7 +6,7 @@
 use rayon::prelude::*;
 use wide::f32x8;
 
-use super::{Lattice, Scaling, NONE};
+use super::{sum_partials, Lattice, Scaling, NONE};
 use crate::simd::{axpy_row, load_row_masked, Row};
 
 /// Lattice-sized buffers for [`Lattice::splat_blur_padded`], reused across iterations.
@@ -51,18 +51,7 @@ impl Lattice {
         workspace.values.resize(m * V, f32x8::ZERO);
         workspace.next.resize(m * V, f32x8::ZERO);
         let (mut values, mut next) = (std::mem::take(&mut workspace.values), std::mem::take(&mut workspace.next));
-        {
-            let partial = &workspace.partial;
-            values.par_chunks_mut(4096).enumerate().for_each(|(k, v)| {
-                let (offset, len) = (k * 4096, v.len());
-                v.copy_from_slice(&partial[0][offset..offset + len]);
-                for other in &partial[1..] {
-                    for (a, &b) in v.iter_mut().zip(&other[offset..offset + len]) {
-                        *a += b;
-                    }
-                }
-            });
-        }
+        sum_partials(&mut values, &workspace.partial);
         let half = f32x8::splat(0.5);
         for j in 0..=d {
             let neighbours = &self.neighbours[j * m..(j + 1) * m];
