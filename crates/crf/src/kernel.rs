@@ -48,12 +48,18 @@ impl Kernel {
         let n = lattice.len();
         let mut ones = lattice.filter(&vec![1.0f32; n], 1, false);
         let self_weight = if exclude_self { lattice.self_weights() } else { Vec::new() };
+        // A pixel alone in feature space keeps, once its own weight is out, only the rounding of the lattice sums
+        // (about 1e-6 of them): normalising by that amplified rounding noise by up to 1e20 and gave such pixels
+        // arbitrary labels that differed between two orderings of the same sums. Below a thousandth of its total
+        // weight a pixel has no neighbours: it sends and receives no messages (normaliser 0).
         for (v, w) in ones.iter_mut().zip(&self_weight) {
-            *v -= w;
+            let rest = *v - w;
+            *v = if rest > ISOLATED * *v { rest } else { 0.0 };
         }
+        let inverse = |v: f32, f: fn(f32) -> f32| if v > 0.0 { 1.0 / f(v) } else { 0.0 };
         let norm = match normalization {
-            Normalization::Symmetric => ones.iter().map(|&v| 1.0 / (v.max(0.0) + 1e-20).sqrt()).collect(),
-            Normalization::DivideByOnes => ones.iter().map(|&v| 1.0 / (v.max(0.0) + 1e-20)).collect(),
+            Normalization::Symmetric => ones.iter().map(|&v| inverse(v, f32::sqrt)).collect(),
+            Normalization::DivideByOnes => ones.iter().map(|&v| inverse(v, |v| v)).collect(),
             Normalization::None => vec![1.0; n],
         };
         Ok(Kernel { lattice, normalization, exclude_self, norm, self_weight })
@@ -149,6 +155,9 @@ impl Kernel {
         }
     }
 }
+
+/// Share of a pixel's total kernel weight below which, without its own weight, it counts as having no neighbours.
+const ISOLATED: f32 = 1e-3;
 
 /// Reusable buffers for [`Kernel::apply_into`].
 #[derive(Debug, Default)]

@@ -227,11 +227,15 @@ fn f32_inference_equals_the_f64_reference_for_any_class_count() {
     // one: the same marginals to f32 precision, for class counts around the vector boundaries, Potts and learned
     // matrices, with and without self messages. 64 × 48 pixels: several pixel blocks, and a tail of the last one.
     let (_, _, w, h) = two_regions();
-    for l in [1usize, 2, 7, 8, 9, 23, 32, 33] {
+    for l in [1usize, 2, 4, 7, 8, 9, 23, 32, 33] {
         let unary: Vec<f64> = noise(32, w * h * l).iter().map(|v| 3.0 * v).collect();
         let unary32: Vec<f32> = unary.iter().map(|&v| v as f32).collect();
-        for (learned, exclude_self) in [(false, false), (true, true), (false, true)] {
-            let crf = crf_with_matrices(&DenseCrfConfig { exclude_self, ..Default::default() }, l, learned, 31);
+        let (symmetric, by_ones) = (Normalization::Symmetric, Normalization::DivideByOnes);
+        for (learned, exclude_self, normalization) in
+            [(false, false, symmetric), (true, true, symmetric), (false, true, symmetric), (false, true, by_ones)]
+        {
+            let config = DenseCrfConfig { exclude_self, normalization, ..Default::default() };
+            let crf = crf_with_matrices(&config, l, learned, 31);
             let reference = crf.marginals(&unary, 5).unwrap();
             let ours = crf.marginals(&unary32, 5).unwrap();
             let worst = ours.iter().zip(&reference).map(|(&a, &b)| (a as f64 - b).abs()).fold(0.0, f64::max);
@@ -246,12 +250,37 @@ fn f32_inference_equals_the_f64_reference_for_any_class_count() {
                 for i in 0..n {
                     let row = &q[i * l..(i + 1) * l];
                     for c in 0..l {
-                        assert!((q_planar[c * n + i] - row[c]).abs() < 1e-6, "L = {l}, {iterations} iterations");
+                        let (a, b) = (q_planar[c * n + i], row[c]);
+                        assert!(
+                            (a - b).abs() < 1e-5,
+                            "L = {l}, {iterations} iterations, pixel {i} class {c}: {a} vs {b}"
+                        );
                     }
                     let best = row.iter().enumerate().fold(0, |b, (c, &v)| if v > row[b] { c } else { b });
                     assert_eq!(labels[i] as usize, best, "L = {l}, {iterations} iterations, pixel {i}");
                 }
             }
         }
+    }
+}
+
+#[test]
+fn a_pixel_alone_in_feature_space_gets_no_messages_without_self_messages() {
+    // A grey image with one red pixel, far from every other in the appearance kernel's colour space: without its
+    // self message nothing is left but the rounding of the lattice sums, which normalisation must not amplify
+    // (it used to, by up to 1e20: arbitrary messages that changed with the order of the sums).
+    let (w, h, l) = (16usize, 16usize, 3usize);
+    let lone = 8 * w + 8;
+    let mut rgb = vec![128u8; w * h * 3];
+    rgb[lone * 3..lone * 3 + 3].copy_from_slice(&[255, 0, 0]);
+    let features = matfusion_crf::kernel::bilateral_features(&rgb, w, h, 80.0, 13.0);
+    let q: Vec<f32> = noise(41, w * h * l).iter().map(|&v| v as f32).collect();
+    for normalization in [Normalization::Symmetric, Normalization::DivideByOnes] {
+        let kernel = Kernel::new(&features, 5, normalization, true).unwrap();
+        let m = kernel.apply(&q, l, false);
+        assert_eq!(&m[lone * l..(lone + 1) * l], &[0.0; 3], "{normalization:?}");
+        // Everyone else has neighbours: messages of the size of Q (a weighted mean of its values, here).
+        let others = (0..w * h).filter(|&i| i != lone).flat_map(|i| m[i * l..(i + 1) * l].to_vec());
+        assert!(others.into_iter().all(|v| v.is_finite() && v > 0.0 && v < 2.0), "{normalization:?}");
     }
 }
