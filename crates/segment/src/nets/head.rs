@@ -7,6 +7,7 @@ use burn::nn::conv::{Conv2d, ConvTranspose2d};
 use burn::tensor::{Device, Tensor};
 use serde::{Deserialize, Serialize};
 
+use super::cpu_conv::conv_linear;
 use super::layers::{bilinear_upsample, crop, zero_score};
 
 /// Output stride of the finest skip: FCN-32s, FCN-16s or FCN-8s.
@@ -101,12 +102,12 @@ impl FcnHead {
     /// Class scores [B, L, H, W] for input of `size` = [H, W], from features [stride 8, 16, 32].
     pub fn forward(&self, features: [Tensor<4>; 3], size: [usize; 2]) -> Tensor<4> {
         let [f8, f16, f32] = features;
-        let mut scores = self.score_fr.forward(f32);
+        let mut scores = conv_linear(&self.score_fr, f32);
         if let (Some(up), Some(score)) = (&self.upscore2, &self.score_pool4) {
-            scores = self.fuse(up.forward(scores), score.forward(f16), 5);
+            scores = self.fuse(up.forward(scores), conv_linear(score, f16), 5);
         }
         if let (Some(up), Some(score)) = (&self.upscore_pool4, &self.score_pool3) {
-            scores = self.fuse(up.forward(scores), score.forward(f8), 9);
+            scores = self.fuse(up.forward(scores), conv_linear(score, f8), 9);
         }
         let offset = match (self.geometry, self.level) {
             (Geometry::Aligned, _) => 0,

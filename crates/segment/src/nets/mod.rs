@@ -1,6 +1,7 @@
 //! The segmentation networks: FCN-32s/16s/8s on VGG-16 exactly as the reference Caffe models, a VGG-16 FCN-8s
 //! with a slim fc6 (3×3 dilated, 1024 channels), and an FCN-8s-style network on EfficientNet-Lite0 for CPU real time.
 
+pub mod cpu_conv;
 pub mod efficientnet;
 pub mod head;
 pub mod layers;
@@ -10,10 +11,10 @@ use burn::module::Module;
 use burn::nn::conv::Conv2d;
 use burn::nn::conv::Conv2dConfig;
 use burn::nn::{Dropout, DropoutConfig, PaddingConfig2d};
-use burn::tensor::activation::relu;
 use burn::tensor::{Device, Tensor};
 use serde::{Deserialize, Serialize};
 
+use cpu_conv::conv_relu;
 use efficientnet::EfficientNetLite0;
 use head::{FcnHead, Geometry, SkipLevel};
 use vgg::Vgg16;
@@ -163,8 +164,8 @@ impl Network {
         match self {
             Network::Vgg(net) => {
                 let [pool3, pool4, pool5] = net.backbone.forward(input);
-                let fc6 = net.dropout.forward(relu(net.fc6.forward(pool5)));
-                let fc7 = net.dropout.forward(relu(net.fc7.forward(fc6)));
+                let fc6 = net.dropout.forward(conv_relu(&net.fc6, pool5));
+                let fc7 = net.dropout.forward(conv_relu(&net.fc7, fc6));
                 net.head.forward([pool3, pool4, fc7], [h, w])
             }
             Network::Lite(net) => {

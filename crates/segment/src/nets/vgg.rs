@@ -4,9 +4,9 @@
 use burn::module::Module;
 use burn::nn::conv::Conv2d;
 use burn::nn::pool::{MaxPool2d, MaxPool2dConfig};
-use burn::tensor::activation::relu;
 use burn::tensor::{Device, Tensor};
 
+use super::cpu_conv::conv_relu;
 use super::layers::conv;
 
 /// Convolutions per block and their channels: conv1_1 … conv5_3.
@@ -55,7 +55,7 @@ impl Vgg16 {
 
     /// The convolutions `layers` with ReLU, then the pool.
     fn block(&self, x: Tensor<4>, layers: std::ops::Range<usize>) -> Tensor<4> {
-        let h = self.convs[layers].iter().fold(x, |h, conv| relu(conv.forward(h)));
+        let h = self.convs[layers].iter().fold(x, |h, conv| conv_relu(conv, h));
         self.pool.forward(h)
     }
 }
