@@ -155,6 +155,9 @@ struct Conv {
 /// About this many im2col values per tile (4 MiB): large enough for the matrix product to run at full speed,
 /// small enough that several tiles share the threads.
 const TILE_VALUES: usize = 1 << 20;
+/// At most this many output pixels per tile: shallow inputs (a 1×1 convolution of few channels) would otherwise
+/// make one tile of the whole image, split only by output channels into thin products.
+const TILE_PIXELS: usize = 4096;
 
 impl Conv {
     fn output_hw(&self) -> Option<[usize; 2]> {
@@ -198,7 +201,7 @@ impl Conv {
         if pixels == 0 {
             return out;
         }
-        let rows_per_tile = (TILE_VALUES / depth / ow).clamp(1, oh);
+        let rows_per_tile = ((TILE_VALUES / depth).min(TILE_PIXELS) / ow).clamp(1, oh);
         let tiles = oh.div_ceil(rows_per_tile);
         // Few tiles (the small deep layers, fc6): split the output channels too, so that every thread has work.
         let workers = 2 * rayon::current_num_threads();
