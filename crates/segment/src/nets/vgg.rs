@@ -7,6 +7,7 @@ use burn::nn::pool::{MaxPool2d, MaxPool2dConfig};
 use burn::tensor::{Device, Tensor};
 
 use super::cpu_conv::conv_relu;
+use super::cpu_pool::max_pool;
 use super::layers::conv;
 
 /// Convolutions per block and their channels: conv1_1 … conv5_3.
@@ -56,6 +57,6 @@ impl Vgg16 {
     /// The convolutions `layers` with ReLU, then the pool.
     fn block(&self, x: Tensor<4>, layers: std::ops::Range<usize>) -> Tensor<4> {
         let h = self.convs[layers].iter().fold(x, |h, conv| conv_relu(conv, h));
-        self.pool.forward(h)
+        max_pool(&self.pool, h)
     }
 }
