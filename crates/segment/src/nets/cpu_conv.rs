@@ -12,13 +12,15 @@
 use burn::backend::flex::{FlexTensor, Layout};
 use burn::backend::ops::{ActivationOps, ConvOptions, ModuleOps};
 use burn::backend::tensor::FloatTensor;
-use burn::backend::{backend_extension, Backend, Dispatch, DispatchDevice, Flex};
+use burn::backend::{backend_extension, Backend, Dispatch, Flex};
 use burn::nn::conv::Conv2d;
 use burn::nn::PaddingConfig2d;
 use burn::tensor::activation::relu;
 use burn::tensor::{Bytes, DType, Tensor};
 use faer::{Accum, MatMut, MatRef, Par};
 use rayon::prelude::*;
+
+use super::layers::is_cpu_inference;
 
 /// Zero padding and dilation of a stride-1 convolution, and whether a ReLU follows it.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -51,7 +53,7 @@ fn forward(conv: &Conv2d, x: Tensor<4>, with_relu: bool) -> Tensor<4> {
         }
     };
     let device = x.device();
-    let on_cpu_inference = !device.is_autodiff() && matches!(device.as_dispatch(), DispatchDevice::Flex(_));
+    let on_cpu_inference = is_cpu_inference(&device);
     let padding = match conv.padding {
         PaddingConfig2d::Explicit(top, left, bottom, right) => Some([top, bottom, left, right]),
         PaddingConfig2d::Valid => Some([0; 4]),

@@ -6,11 +6,13 @@
 use burn::backend::flex::{FlexTensor, Layout};
 use burn::backend::ops::ModuleOps;
 use burn::backend::tensor::FloatTensor;
-use burn::backend::{backend_extension, Backend, Dispatch, DispatchDevice, Flex};
+use burn::backend::{backend_extension, Backend, Dispatch, Flex};
 use burn::nn::pool::MaxPool2d;
 use burn::nn::PaddingConfig2d;
 use burn::tensor::{Bytes, DType, Tensor};
 use rayon::prelude::*;
+
+use super::layers::is_cpu_inference;
 
 /// `pool.forward(x)`, through [`MaxPool2x2Backend`] when `pool` is 2×2, stride 2, unpadded, rounding up.
 pub fn max_pool(pool: &MaxPool2d, x: Tensor<4>) -> Tensor<4> {
@@ -21,7 +23,7 @@ pub fn max_pool(pool: &MaxPool2d, x: Tensor<4>) -> Tensor<4> {
         && pool.dilation == [1, 1]
         && pool.ceil_mode
         && matches!(pool.padding, PaddingConfig2d::Valid | PaddingConfig2d::Explicit(0, 0, 0, 0));
-    let on_cpu_inference = !device.is_autodiff() && matches!(device.as_dispatch(), DispatchDevice::Flex(_));
+    let on_cpu_inference = is_cpu_inference(&device);
     if !(vgg_pool && on_cpu_inference && x.dtype() == DType::F32 && h >= 2 && w >= 2) {
         return pool.forward(x);
     }

@@ -70,11 +70,16 @@ pub fn crop(t: Tensor<4>, top: usize, left: usize, h: usize, w: usize) -> Tensor
     t.narrow(2, top, h).narrow(3, left, w)
 }
 
+/// Whether `device` is the CPU backend without autodiff: where our own inference operations (ReLU6, the stride-1
+/// convolution, VGG's pooling) replace burn's; training and other backends keep burn's.
+pub fn is_cpu_inference(device: &Device) -> bool {
+    !device.is_autodiff() && matches!(device.as_dispatch(), DispatchDevice::Flex(_))
+}
+
 /// min(max(x, 0), 6): EfficientNet-Lite's activation. On the CPU backend without autodiff (inference) it is
 /// [`Relu6Backend::relu6`]; elsewhere burn's `clamp`, whose autodiff records the backward pass.
 pub fn relu6(x: Tensor<4>) -> Tensor<4> {
-    let device = x.device();
-    if device.is_autodiff() || !matches!(device.as_dispatch(), DispatchDevice::Flex(_)) {
+    if !is_cpu_inference(&x.device()) {
         return x.clamp(0.0, 6.0);
     }
     Tensor::from_dispatch(<Dispatch as Relu6Backend>::relu6(x.into_dispatch()))
