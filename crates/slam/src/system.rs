@@ -101,6 +101,12 @@ pub struct TrackingConfig {
     pub effective_points: f64,
     /// Keyframe pyramids kept for alignment (the rest are rebuilt from their frames when needed).
     pub cached_pyramids: usize,
+    /// When the alignment started from the RANSAC pose ends farther than this from the constant-velocity
+    /// prediction, the alignment is also run from the prediction and the one with more correspondences is kept
+    /// (a poor RANSAC pose can lead ICP into a wrong minimum), metres.
+    pub cross_check_m: f64,
+    /// … degrees.
+    pub cross_check_deg: f64,
 }
 
 impl Default for TrackingConfig {
@@ -114,6 +120,8 @@ impl Default for TrackingConfig {
             reinitialise_after_lost: 30,
             effective_points: 400.0,
             cached_pyramids: 12,
+            cross_check_m: 0.03,
+            cross_check_deg: 3.0,
         }
     }
 }
@@ -179,6 +187,9 @@ impl SlamConfig {
         }
         if !(self.icp.noise_depth_m >= 0.0 && self.icp.noise_depth_m.is_finite()) {
             return bad("icp.noise_depth_m must be a finite depth ≥ 0");
+        }
+        if !(self.tracking.cross_check_m >= 0.0 && self.tracking.cross_check_deg >= 0.0) {
+            return bad("tracking.cross_check_m and cross_check_deg must be ≥ 0 (infinite turns the cross-check off)");
         }
         if self.orb.max_features < 8 || self.orb.levels == 0 || self.orb.scale_factor <= 1.0 {
             return bad("orb needs max_features ≥ 8, levels ≥ 1, scale_factor > 1");
@@ -255,6 +266,11 @@ pub struct SlamStats {
     pub optimisations: usize,
     /// Frames whose initial pose came from RANSAC on features (the rest used the constant-velocity prediction).
     pub ransac_initialised: usize,
+    /// Frames aligned from both the RANSAC pose and the prediction because the first result was far from the
+    /// prediction ([`TrackingConfig::cross_check_m`]).
+    pub cross_checks: usize,
+    /// … of which the alignment from the prediction won.
+    pub cross_checks_to_prediction: usize,
     /// Keyframe decisions that switched to an existing keyframe instead of making a new one.
     pub keyframes_reused: usize,
     /// Frames made keyframes after the fact because the frame after them could not be tracked against the reference.
@@ -696,7 +712,10 @@ impl Slam {
     }
 
     /// Aligns the frame to the reference keyframe: RANSAC initial pose where features allow, else the
-    /// constant-velocity prediction; the dense result is checked for overlap and plausible motion.
+    /// constant-velocity prediction; the dense result is checked for overlap and plausible motion. A result from
+    /// the RANSAC pose far from the prediction is cross-checked against the alignment from the prediction: the one
+    /// with more correspondences wins. (On quarter-size synthetic frames RANSAC poses up to 33 cm off led ICP
+    /// into minima 13–27 cm from the truth with half the overlap, which the plausibility bounds let through.)
     fn track_against(&mut self, reference: usize, prepared: &Prepared) -> Option<(usize, Pose, IcpResult)> {
         let predicted = self.last_keyframe_from_camera * self.velocity;
         let keyframe = &self.keyframes[reference];
@@ -708,24 +727,42 @@ impl Slam {
             self.config.ransac.min_inliers,
         );
         let reference_pyramid = self.pyramids.get(keyframe, &self.config.pyramid);
-        let mut initials = Vec::with_capacity(2);
-        if let Some(fit) = &fit {
-            initials.push(fit.target_from_source);
-        }
-        initials.push(predicted);
-        let mut best: Option<IcpResult> = None;
-        for initial in initials {
-            let icp = align(&reference_pyramid, &prepared.pyramid, &initial, &self.config.icp);
-            if icp.success && self.plausible(&self.last_keyframe_from_camera, &icp.reference_from_current) {
-                // The first plausible success is taken: the prediction is only the fallback.
-                best = Some(icp);
-                break;
+        let usable = |icp: IcpResult| {
+            (icp.success && self.plausible(&self.last_keyframe_from_camera, &icp.reference_from_current)).then_some(icp)
+        };
+        let from_features = fit.as_ref().and_then(|fit| {
+            usable(align(&reference_pyramid, &prepared.pyramid, &fit.target_from_source, &self.config.icp))
+        });
+        let tracking = &self.config.tracking;
+        let agrees = |icp: &IcpResult| {
+            let step = predicted.inverse() * icp.reference_from_current;
+            step.translation.vector.norm() <= tracking.cross_check_m
+                && rotation_angle(&step).to_degrees() <= tracking.cross_check_deg
+        };
+        // (result, whether it started from the RANSAC pose)
+        let best = match from_features {
+            Some(icp) if agrees(&icp) => Some((icp, true)),
+            from_features => {
+                let from_prediction =
+                    usable(align(&reference_pyramid, &prepared.pyramid, &predicted, &self.config.icp));
+                match (from_features, from_prediction) {
+                    (Some(a), Some(b)) => {
+                        self.stats.cross_checks += 1;
+                        if b.overlap > a.overlap {
+                            self.stats.cross_checks_to_prediction += 1;
+                            Some((b, false))
+                        } else {
+                            Some((a, true))
+                        }
+                    }
+                    (Some(a), None) => Some((a, true)),
+                    (None, b) => b.map(|b| (b, false)),
+                }
             }
-        }
-        if fit.is_some() && best.is_some() {
-            self.stats.ransac_initialised += 1;
-        }
-        best.map(|icp| (reference, icp.reference_from_current, icp))
+        };
+        let (icp, from_ransac) = best?;
+        self.stats.ransac_initialised += from_ransac as usize;
+        Some((reference, icp.reference_from_current, icp))
     }
 
     /// Makes the last tracked frame a keyframe after the fact; returns its id and its reference. Used when a frame

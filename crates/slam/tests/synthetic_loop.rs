@@ -1,38 +1,56 @@
-//! Loop closure on a synthetic loop (the camera returns to its start): it must reduce the trajectory error.
+//! Tracking and loop closure on synthetic loops (the camera returns to its start) at quarter size (320×240, which
+//! keeps the tests short; the full-size figures are in `benches/slam.rs`).
 
 mod common;
 
 use matfusion_core::{RgbdFrame, StampedPose, Trajectory};
-use matfusion_slam::{run_sequence, Slam, SlamConfig};
+use matfusion_slam::{run_sequence, Slam, SlamConfig, SlamStats};
 use matfusion_synth::{PathKind, Preset, Sequence, SynthConfig, TextureLibrary, TextureSearch};
 
-#[test]
-fn loop_closure_reduces_drift_on_a_synthetic_loop() {
-    // Quarter-size frames keep the test short; the full-size figures are in `benches/slam.rs`.
+/// Runs the tracker (with or without loop closure) on a rendered office loop of `frames` quarter-size frames;
+/// returns each run's ATE (metres) and statistics.
+fn office_loop(frames: usize, runs: &[bool]) -> Vec<(f64, SlamStats)> {
     let library = TextureLibrary::load(&TextureSearch::default());
     let mut config =
-        SynthConfig { preset: Preset::Office, seed: 31, frames: 300, width: 320, height: 240, ..Default::default() };
+        SynthConfig { preset: Preset::Office, seed: 31, frames, width: 320, height: 240, ..Default::default() };
     config.path.kind = PathKind::Loop;
     let sequence = Sequence::new(&config, &library).unwrap();
-    let frames: Vec<RgbdFrame> = (0..config.frames).map(|i| sequence.rgbd_frame(i).unwrap()).collect();
+    let rendered: Vec<RgbdFrame> = (0..frames).map(|i| sequence.rgbd_frame(i).unwrap()).collect();
     let ground_truth = Trajectory::new(
-        frames
+        rendered
             .iter()
             .map(|f| StampedPose { timestamp: f.timestamp, world_from_camera: f.ground_truth.unwrap() })
             .collect(),
     );
-    let run = |loops: bool| {
-        let mut slam_config = SlamConfig::default();
-        slam_config.loops.enabled = loops;
-        let mut slam = Slam::new(slam_config, *sequence.camera()).unwrap();
-        let report = run_sequence(&mut slam, frames.len(), |i| Ok::<_, String>(frames[i].clone()), |_| {}).unwrap();
-        assert_eq!(report.trajectory.len(), frames.len(), "{:?}", report.stats);
-        (common::ate_m(&ground_truth, &report.trajectory), report.stats)
-    };
-    let (with_loops, stats) = run(true);
-    let (without, _) = run(false);
+    runs.iter()
+        .map(|&loops| {
+            let mut slam_config = SlamConfig::default();
+            slam_config.loops.enabled = loops;
+            let mut slam = Slam::new(slam_config, *sequence.camera()).unwrap();
+            let report = run_sequence(&mut slam, frames, |i| Ok::<_, String>(rendered[i].clone()), |_| {}).unwrap();
+            assert_eq!(report.trajectory.len(), frames, "{:?}", report.stats);
+            (common::ate_m(&ground_truth, &report.trajectory), report.stats)
+        })
+        .collect()
+}
+
+#[test]
+fn loop_closure_reduces_drift_on_a_synthetic_loop() {
+    let runs = office_loop(600, &[true, false]);
+    let ((with_loops, stats), (without, _)) = (&runs[0], &runs[1]);
     assert!(stats.loop_closures > 0, "{stats:?}");
-    // Measured: 0.102 m with loop closure, 0.139 m without (with residuals weighted by depth noise; uniform
-    // weights gave 0.051 and 0.115 m at this quarter size, and worse figures at full size and on TUM).
-    assert!(with_loops < 0.8 * without, "ATE {with_loops:.4} m with loop closure, {without:.4} m without ({stats:?})");
+    // Measured: 1.03 mm with loop closure, 2.25 mm without (before the pyramid kept its coarsest level at 40
+    // pixels: 0.30 m without loop closure).
+    let message = format!("ATE {with_loops:.5} m with loop closure, {without:.5} m without ({stats:?})");
+    assert!(*with_loops < 0.8 * without, "{message}");
+    assert!(*with_loops < 0.005, "{message}");
+}
+
+#[test]
+fn fast_motion_on_small_frames_keeps_every_frame_near_the_truth() {
+    // The same loop in half the frames: twice the motion per frame. Measured: 1.27 mm without loop closure. Before,
+    // frames were aligned down to 20×15 pixels and single frames jumped by 13–27 cm (0.139 m); with the pyramid
+    // fixed but without the cross-check of RANSAC-started alignments against the prediction, 0.211 m.
+    let (ate, stats) = office_loop(300, &[false]).remove(0);
+    assert!(ate < 0.005, "ATE {ate:.5} m ({stats:?})");
 }
