@@ -280,6 +280,12 @@ pub struct SlamStats {
 /// Motion credited to a reinitialisation after long loss, in the units of [`Keyframe::motion`].
 const UNKNOWN_MOTION: f64 = 1000.0;
 
+/// Whether `to` is within `max_m` metres and `max_deg` degrees of `from`.
+fn within(from: &Pose, to: &Pose, max_m: f64, max_deg: f64) -> bool {
+    let step = from.inverse() * to;
+    step.translation.vector.norm() <= max_m && rotation_angle(&step).to_degrees() <= max_deg
+}
+
 /// Motion of one step in the units of [`Keyframe::motion`]: metres plus 1 m per 100° of rotation.
 fn motion_of(step: &Pose) -> f64 {
     step.translation.vector.norm() + rotation_angle(step).to_degrees() / 100.0
@@ -706,9 +712,8 @@ impl Slam {
     }
 
     fn plausible(&self, from: &Pose, to: &Pose) -> bool {
-        let step = from.inverse() * to;
-        step.translation.vector.norm() <= self.config.tracking.max_frame_translation_m
-            && rotation_angle(&step).to_degrees() <= self.config.tracking.max_frame_rotation_deg
+        let tracking = &self.config.tracking;
+        within(from, to, tracking.max_frame_translation_m, tracking.max_frame_rotation_deg)
     }
 
     /// Aligns the frame to the reference keyframe: RANSAC initial pose where features allow, else the
@@ -735,9 +740,7 @@ impl Slam {
         });
         let tracking = &self.config.tracking;
         let agrees = |icp: &IcpResult| {
-            let step = predicted.inverse() * icp.reference_from_current;
-            step.translation.vector.norm() <= tracking.cross_check_m
-                && rotation_angle(&step).to_degrees() <= tracking.cross_check_deg
+            within(&predicted, &icp.reference_from_current, tracking.cross_check_m, tracking.cross_check_deg)
         };
         // (result, whether it started from the RANSAC pose)
         let best = match from_features {
