@@ -23,6 +23,23 @@ pub const MAX_DIM: usize = 16;
 
 const NONE: u32 = u32::MAX;
 
+/// Axis counts d + 1 up to this have their path sets in one u128 per point and direction (2^(d+1) masks): feature
+/// dimensions up to 6, every kernel of the system; larger ones walk the paths.
+const PATH_SET_AXES: usize = 7;
+
+/// Pixels per parallel task of the per-pixel passes.
+const PIXELS_PER_TASK: usize = 4096;
+
+/// 2^-k for a path of k steps (`powi` with a run-time exponent is a library call per path).
+#[inline]
+fn halves() -> [f64; MAX_DIM + 2] {
+    let mut halves = [1f64; MAX_DIM + 2];
+    for k in 1..halves.len() {
+        halves[k] = halves[k - 1] * 0.5;
+    }
+    halves
+}
+
 /// A lattice point's coordinates (the first d of d + 1; the last is implied by the zero sum), four i16 per word.
 #[derive(Clone, Copy, Eq)]
 struct Key<const W: usize>([u64; W]);
@@ -228,18 +245,115 @@ impl Lattice {
     /// B_{v_r v_s}`. (Exact, also at the sparse fringe of the feature set; used to take a pixel's message to itself
     /// out of the mean-field update.)
     pub fn self_weights(&self) -> Vec<f32> {
+        if self.d < PATH_SET_AXES {
+            self.self_weights_from_path_sets()
+        } else {
+            self.self_weights_by_walks()
+        }
+    }
+
+    /// [`Lattice::self_weights`] with every path looked up in [`Lattice::path_sets`]: a few bit tests per pixel.
+    fn self_weights_from_path_sets(&self) -> Vec<f32> {
+        let v = self.d + 1;
+        let sets = self.path_sets();
+        let full = (1u32 << v) - 1;
+        let halves = halves();
+        let has = |set: u128, mask: u32| ((set >> mask) & 1) as u32;
+        let mut self_weights = vec![0f32; self.n];
+        self_weights.par_chunks_mut(PIXELS_PER_TASK).enumerate().for_each(|(k, chunk)| {
+            let mut paths = [0f64; PATH_SET_AXES * (PATH_SET_AXES + 1) / 2];
+            let mut previous: &[u32] = &[];
+            for (j, out) in chunk.iter_mut().enumerate() {
+                let i = k * PIXELS_PER_TASK + j;
+                let vertices = &self.vertex[i * v..(i + 1) * v];
+                // The same block of path weights, in the same order, as `self_weights_by_walks` builds; image
+                // neighbours often share their simplex, whose block is then still in `paths`.
+                if vertices != previous {
+                    let edge_axes = &self.step_axis[i * v..(i + 1) * v];
+                    let mut next = 0;
+                    for r in 0..v {
+                        let [down_r, up_r] = sets[vertices[r] as usize];
+                        paths[next] = 1.0 + halves[v] * (has(up_r, full) + has(down_r, full)) as f64;
+                        next += 1;
+                        let mut edges = 0u32;
+                        for s in r + 1..v {
+                            edges |= 1 << edge_axes[s - 1];
+                            let rest = full ^ edges;
+                            let [down_s, up_s] = sets[vertices[s] as usize];
+                            // Sums of at most four powers of two: exact in any order.
+                            let along = (has(up_r, edges) + has(down_s, edges)) as f64;
+                            let back = (has(down_r, rest) + has(up_s, rest)) as f64;
+                            paths[next] =
+                                halves[edges.count_ones() as usize] * along + halves[rest.count_ones() as usize] * back;
+                            next += 1;
+                        }
+                    }
+                    previous = vertices;
+                }
+                *out = self.diagonal(i, &paths[..v * (v + 1) / 2]);
+            }
+        });
+        self_weights
+    }
+
+    /// For every lattice point and direction (0: `n1` steps, 1: `n2` steps) the set of the one-way paths from it
+    /// that exist: bit `mask` is set when the path taking one step along each axis in `mask`, in ascending axis
+    /// order (the blur's), meets only existing points. Dynamic programming over a mask's lowest axis j: that path
+    /// exists when the neighbour q along j does and q's path for the mask without j does, a mask whose lowest axis
+    /// is above j, found in an earlier round. d + 1 rounds of one neighbour lookup per point and direction, against
+    /// the walks' chains of dependent lookups (up to d + 1 per path, 2(d + 1)d paths per distinct simplex).
+    fn path_sets(&self) -> Vec<[u128; 2]> {
+        let (m, v) = (self.m, self.d + 1);
+        // The empty path always exists.
+        let mut sets = vec![[1u128; 2]; m];
+        let mut previous = sets.clone();
+        for j in (0..v).rev() {
+            // The masks whose lowest axis is above j (the empty one too): the multiples of 2^(j+1) below 2^v.
+            let above = (0..1usize << v).step_by(1 << (j + 1)).fold(0u128, |acc, mask| acc | 1 << mask);
+            previous.copy_from_slice(&sets);
+            let previous = &previous;
+            let neighbours = &self.neighbours[j * m..(j + 1) * m];
+            sets.par_iter_mut().with_min_len(4096).zip(neighbours.par_iter()).for_each(|(set, pair)| {
+                for (direction, &q) in pair.iter().enumerate() {
+                    if q != NONE {
+                        // Path `mask` from q becomes path `mask | 1 << j` from here: bit mask + 2^j.
+                        set[direction] |= (previous[q as usize][direction] & above) << (1 << j);
+                    }
+                }
+            });
+        }
+        sets
+    }
+
+    /// Pixel i's `K_ii = α Σ_{r ≤ s} b_r b_s P_rs` from its simplex's path weights `paths` in block order: for
+    /// each vertex r its own paths, then the paths between r and each later vertex s (both ways).
+    #[inline]
+    fn diagonal(&self, i: usize, paths: &[f64]) -> f32 {
+        let d = self.d;
+        let alpha = 1.0 / (1.0 + halves()[d]);
+        let b = &self.weight[i * (d + 1)..(i + 1) * (d + 1)];
+        let (mut sum, mut next) = (0.0f64, 0);
+        for r in 0..=d {
+            let br = b[r] as f64;
+            sum += br * br * paths[next];
+            next += 1;
+            for &bs in &b[r + 1..] {
+                sum += br * bs as f64 * paths[next];
+                next += 1;
+            }
+        }
+        (alpha * sum) as f32
+    }
+
+    /// [`Lattice::self_weights`] by walking every path through the neighbour table (any dimension).
+    fn self_weights_by_walks(&self) -> Vec<f32> {
         let (d, m) = (self.d, self.m);
-        let alpha = 1.0 / (1.0 + 2f64.powi(-(d as i32)));
         let v = d + 1;
         // The neighbour table point-major for the walks: the steps of the many walks that start at one point read
         // one cache line.
         let by_point: Vec<[u32; 2]> =
             (0..m * v).into_par_iter().map(|k| self.neighbours[(k % v) * m + k / v]).collect();
-        // 2^-k for a path of k steps (`powi` with a run-time exponent is a library call per walk).
-        let mut halves = [1f64; MAX_DIM + 2];
-        for k in 1..halves.len() {
-            halves[k] = halves[k - 1] * 0.5;
-        }
+        let halves = halves();
         // Weight of the path from `from` that takes one step along each axis of `axes` (ascending: the blur's
         // order), all `n2` steps when `up`, else all `n1`: 2^-steps when every point on it exists, else 0.
         let walk = |from: u32, axes: &[u8], up: bool| -> f64 {
@@ -338,18 +452,7 @@ impl Lattice {
                     };
                     &blocks[at..at + size]
                 };
-                let b = &self.weight[i * (d + 1)..(i + 1) * (d + 1)];
-                let (mut sum, mut next) = (0.0f64, 0);
-                for r in 0..=d {
-                    let br = b[r] as f64;
-                    sum += br * br * paths[next];
-                    next += 1;
-                    for &bs in &b[r + 1..] {
-                        sum += br * bs as f64 * paths[next];
-                        next += 1;
-                    }
-                }
-                *out = (alpha * sum) as f32;
+                *out = self.diagonal(i, paths);
             }
         });
         self_weights
@@ -740,6 +843,24 @@ mod tests {
                 [x / 9.0, y / 9.0, 3.0 * (x / 30.0).sin(), 3.0 * (y / 20.0).cos(), 2.0 * noise[i]]
             })
             .collect()
+    }
+
+    #[test]
+    fn self_weights_from_path_sets_equal_the_walks_bit_for_bit() {
+        // Sparse image-like lattices in 5-D and 6-D (no point has all its neighbours), a dense 2-D grid, and 1-D.
+        let five = features(30_000);
+        let six: Vec<f32> =
+            five.chunks(5).enumerate().flat_map(|(i, f)| [f, &[(i % 7) as f32 * 0.6]].concat()).collect();
+        let grid = crate::kernel::position_features(120, 90, 1.3);
+        let line: Vec<f32> = (0..500).map(|i| (i as f32 * 0.37).sin() * 20.0).collect();
+        for (d, f) in [(5, &five), (6, &six), (2, &grid), (1, &line)] {
+            let lattice = Lattice::new(f, d).unwrap();
+            let (fast, walks) = (lattice.self_weights_from_path_sets(), lattice.self_weights_by_walks());
+            assert_eq!(fast.len(), lattice.len());
+            let differ = fast.iter().zip(&walks).filter(|(a, b)| a.to_bits() != b.to_bits()).count();
+            assert_eq!(differ, 0, "d = {d}: {differ} of {} pixels differ", fast.len());
+            assert!(fast.iter().all(|w| *w > 0.0 && w.is_finite()), "d = {d}");
+        }
     }
 
     #[test]

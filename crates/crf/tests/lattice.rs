@@ -135,6 +135,11 @@ fn assert_self_weights_are_the_diagonal(d: usize, features: &[f32], step: usize)
 fn self_weights_equal_the_filter_diagonal() {
     assert_self_weights_are_the_diagonal(2, &matfusion_crf::kernel::position_features(16, 12, 1.5), 1);
     assert_self_weights_are_the_diagonal(5, &bilateral(16, 12, 3.0, 10.0), 1);
+    // 6-D (the depth-aware bilateral kernel, the largest computed from path sets) and 8-D (walked paths).
+    for d in [6, 8] {
+        let features: Vec<f32> = noise(9, 150 * d).iter().map(|&v| 3.0 * v as f32).collect();
+        assert_self_weights_are_the_diagonal(d, &features, 1);
+    }
 }
 
 #[test]
