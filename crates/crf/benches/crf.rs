@@ -98,18 +98,31 @@ fn main() {
         let config = DenseCrfConfig::default();
         let tag = format!("{w}x{h}");
         let reps = if n > 200_000 { 3 } else { 5 };
-        let setup = median_ms(|| drop(config.build(&rgb, w, h, labels, None).unwrap()), reps);
+        // A first frame of its size builds both kernels; later frames of that size reuse the smoothness kernel
+        // (`Kernel::positions`). The comparison with pydensecrf takes the first-frame figure.
+        let first_frame = |build: &dyn Fn()| {
+            median_ms(
+                || {
+                    Kernel::clear_position_cache();
+                    build()
+                },
+                reps,
+            )
+        };
+        let setup = first_frame(&|| drop(config.build(&rgb, w, h, labels, None).unwrap()));
+        let setup_stream = median_ms(|| drop(config.build(&rgb, w, h, labels, None).unwrap()), reps);
         let crf = config.build(&rgb, w, h, labels, None).unwrap();
         let it5 = median_ms(|| drop(infer(&crf, &unary, 5).unwrap()), reps);
         let it10 = median_ms(|| drop(infer(&crf, &unary, 10).unwrap()), reps);
         println!("{tag}_setup_ms: {setup:.1}");
+        println!("{tag}_setup_stream_ms: {setup_stream:.1}");
         println!("{tag}_it5_ms: {it5:.1}");
         println!("{tag}_it10_ms: {it10:.1}");
         println!("{tag}_total_it5_ms: {:.1}", setup + it5);
         let exclude = DenseCrfConfig { exclude_self: true, ..DenseCrfConfig::default() };
         println!(
             "{tag}_setup_exclude_self_ms: {:.1}",
-            median_ms(|| drop(exclude.build(&rgb, w, h, labels, None).unwrap()), reps)
+            first_frame(&|| drop(exclude.build(&rgb, w, h, labels, None).unwrap()))
         );
         // CRF-RNN's layer at inference: no self messages, divide-by-ones, learned (full) class matrices.
         let learned = DenseCrfConfig {
@@ -129,11 +142,13 @@ fn main() {
             ];
             DenseCrf::new(labels, terms, matrix(6, 1.0)).unwrap()
         };
-        let learned_setup = median_ms(|| drop(learned_build()), reps);
+        let learned_setup = first_frame(&|| drop(learned_build()));
+        let learned_setup_stream = median_ms(|| drop(learned_build()), reps);
         let learned_crf = learned_build();
         let interleaved = matfusion_crf::planar_to_interleaved(&unary, labels);
         let learned_it5 = median_ms(|| drop(learned_crf.forward(&interleaved, 5).unwrap()), reps);
         println!("{tag}_crf_rnn_setup_ms: {learned_setup:.1}");
+        println!("{tag}_crf_rnn_setup_stream_ms: {learned_setup_stream:.1}");
         // The same setup kernel by kernel: the smoothness kernel depends on the image size only.
         let kernel_setup = |features: &[f32], dim: usize| {
             median_ms(|| drop(Kernel::new(features, dim, Normalization::DivideByOnes, true).unwrap()), reps)

@@ -1,5 +1,7 @@
 //! Pairwise kernels of a dense CRF: a lattice with a normalisation, and the feature spaces of the seed's eq. 3.
 
+use std::sync::{Arc, Mutex, MutexGuard};
+
 use serde::{Deserialize, Serialize};
 
 use crate::lattice::{Lattice, PaddedWorkspace, Scaling};
@@ -23,13 +25,14 @@ pub enum Normalization {
 /// A Gaussian kernel over per-pixel features, ready to pass messages.
 #[derive(Debug, Clone)]
 pub struct Kernel {
-    lattice: Lattice,
+    // Shared, so that a cached kernel is handed out without copying (see [`Kernel::positions`]).
+    lattice: Arc<Lattice>,
     normalization: Normalization,
     exclude_self: bool,
     /// Per-pixel normaliser (see [`Normalization`]).
-    norm: Vec<f32>,
+    norm: Arc<[f32]>,
     /// The filter's weight of each pixel on itself (empty unless `exclude_self`).
-    self_weight: Vec<f32>,
+    self_weight: Arc<[f32]>,
 }
 
 impl Kernel {
@@ -62,7 +65,44 @@ impl Kernel {
             Normalization::DivideByOnes => ones.iter().map(|&v| inverse(v, |v| v)).collect(),
             Normalization::None => vec![1.0; n],
         };
-        Ok(Kernel { lattice, normalization, exclude_self, norm, self_weight })
+        Ok(Kernel {
+            lattice: Arc::new(lattice),
+            normalization,
+            exclude_self,
+            norm: norm.into(),
+            self_weight: self_weight.into(),
+        })
+    }
+
+    /// The kernel over pixel positions, [`position_features`] (the smoothness kernel), for a `width × height`
+    /// image. It depends on nothing but these arguments, and a camera stream keeps its size: the kernels built
+    /// last are kept (two settings), and a later call with the same arguments gets the same kernel without
+    /// building its lattice, normaliser and self weights again.
+    pub fn positions(
+        width: usize,
+        height: usize,
+        sigma_xy: f32,
+        normalization: Normalization,
+        exclude_self: bool,
+    ) -> Result<Self, CrfError> {
+        let key = PositionKey { width, height, sigma_bits: sigma_xy.to_bits(), normalization, exclude_self };
+        if let Some((_, kernel)) = position_kernels().iter().find(|(k, _)| *k == key) {
+            return Ok(kernel.clone());
+        }
+        // Built outside the lock: another image size does not wait for this one.
+        let kernel = Kernel::new(&position_features(width, height, sigma_xy), 2, normalization, exclude_self)?;
+        let mut cache = position_kernels();
+        cache.retain(|(k, _)| *k != key);
+        if cache.len() >= CACHED_POSITION_KERNELS {
+            cache.remove(0);
+        }
+        cache.push((key, kernel.clone()));
+        Ok(kernel)
+    }
+
+    /// Forgets the kernels [`Kernel::positions`] keeps (for measuring the cost of a first frame).
+    pub fn clear_position_cache() {
+        position_kernels().clear();
     }
 
     /// Number of pixels.
@@ -156,6 +196,26 @@ impl Kernel {
     }
 }
 
+/// How many position kernels [`Kernel::positions`] keeps.
+const CACHED_POSITION_KERNELS: usize = 2;
+
+/// The arguments of [`Kernel::positions`] (σ by its bits: the kernel is reused only for exactly the same σ).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+struct PositionKey {
+    width: usize,
+    height: usize,
+    sigma_bits: u32,
+    normalization: Normalization,
+    exclude_self: bool,
+}
+
+/// The kept position kernels, oldest first. A panic while the lock was held leaves a usable list (every change to
+/// it is a single push, retain or remove), so a poisoned lock is taken over.
+fn position_kernels() -> MutexGuard<'static, Vec<(PositionKey, Kernel)>> {
+    static KERNELS: Mutex<Vec<(PositionKey, Kernel)>> = Mutex::new(Vec::new());
+    KERNELS.lock().unwrap_or_else(|poisoned| poisoned.into_inner())
+}
+
 /// Share of a pixel's total kernel weight below which, without its own weight, it counts as having no neighbours.
 const ISOLATED: f32 = 1e-3;
 
@@ -241,4 +301,40 @@ pub fn depth_bilateral_features(rgb: &[u8], points: &[[f32; 3]], sigma_xyz: f32,
 /// Features `(X / θ, Y / θ, Z / θ)`: the depth-aware smoothness kernel, d = 3.
 pub fn point_features(points: &[[f32; 3]], sigma_xyz: f32) -> Vec<f32> {
     points.iter().flat_map(|p| p.map(|v| v / sigma_xyz)).collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn position_kernels_are_reused_for_the_same_size_and_settings_only() {
+        // The only test of this binary that uses the cache, so nothing else changes it in between.
+        let by_ones = Normalization::DivideByOnes;
+        let first = Kernel::positions(40, 30, 3.0, by_ones, true).unwrap();
+        let again = Kernel::positions(40, 30, 3.0, by_ones, true).unwrap();
+        assert!(Arc::ptr_eq(&first.lattice, &again.lattice) && Arc::ptr_eq(&first.self_weight, &again.self_weight));
+        // The cached kernel filters exactly as a fresh one.
+        let fresh = Kernel::new(&position_features(40, 30, 3.0), 2, by_ones, true).unwrap();
+        let q = crate::testing::uniform_f32(5, 40 * 30 * 3);
+        let (a, b) = (again.apply(&q, 3, false), fresh.apply(&q, 3, false));
+        assert!(a.iter().zip(&b).all(|(x, y)| x.to_bits() == y.to_bits()));
+        // Any other argument is another kernel.
+        for other in [
+            Kernel::positions(30, 40, 3.0, by_ones, true),
+            Kernel::positions(40, 30, 3.5, by_ones, true),
+            Kernel::positions(40, 30, 3.0, Normalization::Symmetric, true),
+            Kernel::positions(40, 30, 3.0, by_ones, false),
+        ] {
+            assert!(!Arc::ptr_eq(&other.unwrap().lattice, &first.lattice));
+        }
+        // Those four pushed the first one out (two are kept); it is built anew.
+        let rebuilt = Kernel::positions(40, 30, 3.0, by_ones, true).unwrap();
+        assert!(!Arc::ptr_eq(&rebuilt.lattice, &first.lattice));
+        Kernel::clear_position_cache();
+        assert!(position_kernels().is_empty());
+        // Bad settings are refused, not cached.
+        assert!(Kernel::positions(40, 30, 0.0, by_ones, true).is_err());
+        assert!(position_kernels().is_empty());
+    }
 }

@@ -138,30 +138,33 @@ impl DenseCrfConfig {
             return Err(CrfError::Invalid(format!("image has {} values, expected {width}×{height}×3", rgb.len())));
         }
         self.validate()?;
-        let (smooth, appearance, smooth_dim, appearance_dim) = match depth {
-            None => (
-                kernel::position_features(width, height, self.sxy_gauss),
-                kernel::bilateral_features(rgb, width, height, self.sxy_bilateral, self.srgb),
-                2,
-                5,
-            ),
+        let (norm, exclude) = (self.normalization, self.exclude_self);
+        match depth {
+            None => Ok([
+                Kernel::positions(width, height, self.sxy_gauss, norm, exclude)?,
+                Kernel::new(
+                    &kernel::bilateral_features(rgb, width, height, self.sxy_bilateral, self.srgb),
+                    5,
+                    norm,
+                    exclude,
+                )?,
+            ]),
             Some(d) => {
                 if d.depth_m.len() != n {
                     return Err(CrfError::Invalid(format!("depth has {} pixels, image {n}", d.depth_m.len())));
                 }
                 let points = kernel::camera_points(&d.depth_m, width, height, d.fx, d.fy, d.cx, d.cy);
-                (
-                    kernel::point_features(&points, self.xyz_gauss),
-                    kernel::depth_bilateral_features(rgb, &points, self.xyz_bilateral, self.srgb),
-                    3,
-                    6,
-                )
+                Ok([
+                    Kernel::new(&kernel::point_features(&points, self.xyz_gauss), 3, norm, exclude)?,
+                    Kernel::new(
+                        &kernel::depth_bilateral_features(rgb, &points, self.xyz_bilateral, self.srgb),
+                        6,
+                        norm,
+                        exclude,
+                    )?,
+                ])
             }
-        };
-        Ok([
-            Kernel::new(&smooth, smooth_dim, self.normalization, self.exclude_self)?,
-            Kernel::new(&appearance, appearance_dim, self.normalization, self.exclude_self)?,
-        ])
+        }
     }
 }
 
