@@ -456,6 +456,22 @@ fn map_and_eval_map_on_a_synthetic_room() {
     }
     assert!(number("map_pixel_acc") > number("frame_pixel_acc"), "{scores}");
     assert!(number("surface_error_median_m") < 0.02, "{scores}");
+    // Per class: the map's and the frames' IoU of every true class, whose means are the mIoU figures.
+    let per_class: Vec<[f64; 3]> = scores
+        .lines()
+        .filter(|l| l.starts_with("iou_"))
+        .map(|l| {
+            let f: Vec<&str> = l.split_whitespace().collect();
+            assert_eq!((f[1], f[3], f[5]), ("map", "frame", "pixels"), "{l}");
+            [f[2], f[4], f[6]].map(|v| v.parse::<f64>().unwrap())
+        })
+        .collect();
+    assert!(per_class.len() >= 3, "{scores}");
+    for (column, key) in [(0, "map_mean_iou"), (1, "frame_mean_iou")] {
+        let mean = per_class.iter().map(|c| c[column]).sum::<f64>() / per_class.len() as f64;
+        assert!((mean - number(key)).abs() < 1e-3, "{key}: {mean} from the classes\n{scores}");
+    }
+    assert!(per_class.iter().all(|c| c[2] > 0.0), "{scores}");
     assert_eq!(value(&scores, "depth_reference"), "clean render");
     // Refusals are one line, and a failed run leaves no output folder.
     let again = dir.path().join("again");

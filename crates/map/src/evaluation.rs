@@ -59,6 +59,8 @@ pub struct MapScores {
     pub map_labelled_accuracy: f64,
     /// Confusion matrix of the map labels.
     pub map_confusion: ConfusionMatrix,
+    /// Confusion matrix of the single-frame predictions on the same pixels (when predictions were given).
+    pub frame_confusion: Option<ConfusionMatrix>,
 }
 
 impl MapEvaluation {
@@ -154,6 +156,7 @@ impl MapEvaluation {
             map_mean_confidence: self.confidence_sum / self.labelled_pixels.max(1) as f64,
             map_labelled_accuracy: self.correct_sum / self.labelled_pixels.max(1) as f64,
             map_confusion: self.map.clone(),
+            frame_confusion: (self.frames_with_predictions > 0).then(|| self.frame.clone()),
         }
     }
 }

@@ -27,7 +27,10 @@ pub struct IcpConfig {
     pub huber_m: f32,
     /// Fewest correspondences, as a fraction of the current frame's valid points, for an alignment to count.
     pub min_overlap: f32,
-    /// Iterations stop once the update is below this (metres and radians).
+    /// A level's iterations stop once the update is below this (metres and radians). 1e-4 (0.1 mm, 0.006°)
+    /// ends the coarse levels' last iterations, which the next finer level refines anyway: on fr1/rpy about 17 %
+    /// fewer linearisations than at 1e-6 with the same ATE to the micrometre, and the synthetic loops within
+    /// ±0.3 mm.
     pub convergence: f64,
     /// Every `finest_stride`-th row and column of the finest level is used (1 = all; the coarser levels always use
     /// every pixel).
@@ -48,7 +51,7 @@ impl Default for IcpConfig {
             photometric_weight: 0.1,
             huber_m: 0.002,
             min_overlap: 0.3,
-            convergence: 1e-6,
+            convergence: 1e-4,
             finest_stride: 2,
             noise_depth_m: 1.0,
         }

@@ -4,8 +4,8 @@
 use std::path::PathBuf;
 
 use anyhow::{Context, Result};
-use matfusion_core::{Error, NUM_MATERIALS};
-use matfusion_eval::SegmentationScores;
+use matfusion_core::{Error, Material, NUM_MATERIALS};
+use matfusion_eval::{ConfusionMatrix, SegmentationScores};
 use matfusion_io::labels::read_label_png;
 use matfusion_io::{open_dataset, read_tum_trajectory, DatasetConfig};
 use matfusion_map::{read_map, MapEvaluation, ScoredFrame};
@@ -95,7 +95,19 @@ pub fn run(args: &Args) -> Result<()> {
     println!("completeness: {:.4}", scores.completeness);
     println!("depth_reference: {}", if sequence.is_some() { "clean render" } else { "sensor depth" });
     println!("frames: {}", keyframes.len());
+    print_per_class(&scores.map_confusion, scores.frame_confusion.as_ref());
     Ok(())
+}
+
+/// `iou_<class>: map M frame F pixels N` for every class of the ground truth: which materials the map gains or
+/// loses against the single frames (the mean scores weigh a class of a few hundred pixels as much as the walls).
+fn print_per_class(map: &ConfusionMatrix, frame: Option<&ConfusionMatrix>) {
+    let frame_iou = frame.map(ConfusionMatrix::per_class_iou);
+    for (class, (iou, pixels)) in map.per_class_iou().into_iter().zip(map.truth_totals()).enumerate() {
+        let (Some(iou), Some(material)) = (iou, Material::from_label(class as u8)) else { continue };
+        let frame = frame_iou.as_ref().and_then(|f| f[class]).map_or(String::new(), |f| format!(" frame {f:.4}"));
+        println!("iou_{}: map {iou:.4}{frame} pixels {pixels}", material.minc_name().replace(' ', "_"));
+    }
 }
 
 fn print_scores(prefix: &str, s: &SegmentationScores) {
