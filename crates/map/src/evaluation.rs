@@ -147,16 +147,17 @@ impl MapEvaluation {
         errors.sort_by(f32::total_cmp);
         let mean = errors.iter().map(|&e| e as f64).sum::<f64>() / errors.len().max(1) as f64;
         let median = errors.get(errors.len() / 2).copied().unwrap_or(0.0) as f64;
+        let frame_confusion = (self.frames_with_predictions > 0).then(|| self.frame.clone());
         MapScores {
             map: self.map.scores(),
-            frame: (self.frames_with_predictions > 0).then(|| self.frame.scores()),
+            frame: frame_confusion.as_ref().map(ConfusionMatrix::scores),
             surface_error_mean_m: mean,
             surface_error_median_m: median,
             completeness: self.complete_pixels as f64 / self.reference_pixels.max(1) as f64,
             map_mean_confidence: self.confidence_sum / self.labelled_pixels.max(1) as f64,
             map_labelled_accuracy: self.correct_sum / self.labelled_pixels.max(1) as f64,
             map_confusion: self.map.clone(),
-            frame_confusion: (self.frames_with_predictions > 0).then(|| self.frame.clone()),
+            frame_confusion,
         }
     }
 }
