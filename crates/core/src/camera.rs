@@ -72,6 +72,9 @@ impl Distortion {
     }
 }
 
+/// The largest image side a camera may have, pixels (16384: past any RGB-D sensor).
+pub const MAX_IMAGE_SIDE: u32 = 16384;
+
 /// A pinhole camera: image size, focal lengths and principal point in pixels, and lens distortion.
 ///
 /// Pixel coordinates put (0, 0) at the centre of the top-left pixel, as TUM, OpenCV and ROS do.
@@ -111,11 +114,20 @@ impl PinholeCamera {
         PinholeCamera { distortion: Distortion::default(), ..*self }
     }
 
-    /// Checks that the parameters describe a usable camera.
+    /// Checks that the parameters describe a usable camera: finite intrinsics and distortion, positive focal
+    /// lengths, and an image of 1 to [`MAX_IMAGE_SIDE`] pixels a side (a typo such as `height = 480000` would
+    /// otherwise allocate gigabytes per image before any frame is read).
     pub fn validate(&self) -> Result<()> {
-        let finite = [self.fx, self.fy, self.cx, self.cy].iter().all(|v| v.is_finite());
+        let d = &self.distortion;
+        let finite = [self.fx, self.fy, self.cx, self.cy, d.k1, d.k2, d.p1, d.p2, d.k3].iter().all(|v| v.is_finite());
         if self.width == 0 || self.height == 0 || !finite || self.fx <= 0.0 || self.fy <= 0.0 {
             return Err(Error::Invalid(format!("invalid camera intrinsics {self:?}")));
+        }
+        if self.width > MAX_IMAGE_SIDE || self.height > MAX_IMAGE_SIDE {
+            return Err(Error::Invalid(format!(
+                "camera image {}×{} is larger than {MAX_IMAGE_SIDE} pixels a side",
+                self.width, self.height
+            )));
         }
         Ok(())
     }
@@ -160,6 +172,17 @@ mod tests {
             p2: 0.0026,
             k3: 1.1633,
         })
+    }
+
+    #[test]
+    fn validation_rejects_unusable_cameras_and_accepts_a_real_one() {
+        assert!(tum_fr1().validate().is_ok());
+        let huge = PinholeCamera::new(640, 480_000, 517.3, 516.5, 318.6, 255.3);
+        assert!(huge.validate().unwrap_err().to_string().contains("larger than 16384"));
+        let nan_lens = tum_fr1().with_distortion(Distortion { k1: f64::NAN, ..Distortion::default() });
+        assert!(nan_lens.validate().is_err());
+        assert!(PinholeCamera::new(0, 480, 517.3, 516.5, 318.6, 255.3).validate().is_err());
+        assert!(PinholeCamera::new(640, 480, 0.0, 516.5, 318.6, 255.3).validate().is_err());
     }
 
     proptest! {

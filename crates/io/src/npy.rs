@@ -91,11 +91,12 @@ pub fn read_npy(path: &Path) -> Result<NpyArray> {
         .filter(|s| !s.is_empty())
         .map(|s| s.parse::<usize>().map_err(|_| bad("shape is not a tuple of integers")))
         .collect::<Result<_>>()?;
-    let count: usize = shape.iter().product();
+    let count =
+        shape.iter().try_fold(1usize, |n, &d| n.checked_mul(d)).ok_or_else(|| bad("shape has too many elements"))?;
     let body = &bytes[start + header_len..];
     let take = |size: usize| -> Result<&[u8]> {
-        body.get(..count * size)
-            .ok_or_else(|| bad(&format!("expected {} bytes of data, found {}", count * size, body.len())))
+        let wanted = count.checked_mul(size).ok_or_else(|| bad("shape has too many elements"))?;
+        body.get(..wanted).ok_or_else(|| bad(&format!("expected {wanted} bytes of data, found {}", body.len())))
     };
     let data = match descr {
         "<f4" => NpyData::F32(take(4)?.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect()),
@@ -175,5 +176,25 @@ mod tests {
         assert!(read_npy(&path).unwrap_err().to_string().contains("magic"));
         let wrong = NpyArray { shape: vec![3, 3], data: NpyData::U8(vec![1, 2]) };
         assert!(write_npy(&path, &wrong).is_err());
+    }
+
+    #[test]
+    fn a_shape_whose_size_overflows_is_an_error() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("huge.npy");
+        for shape in ["(4611686018427387904, 4)", "(4611686018427387904,)"] {
+            let mut dict = format!("{{'descr': '<f4', 'fortran_order': False, 'shape': {shape}, }}");
+            while (10 + dict.len() + 1) % 64 != 0 {
+                dict.push(' ');
+            }
+            dict.push('\n');
+            let mut bytes = b"\x93NUMPY\x01\x00".to_vec();
+            bytes.extend((dict.len() as u16).to_le_bytes());
+            bytes.extend(dict.as_bytes());
+            bytes.extend([0u8; 64]);
+            std::fs::write(&path, &bytes).unwrap();
+            let err = read_npy(&path).unwrap_err().to_string();
+            assert!(err.contains("huge.npy") && err.contains("too many elements"), "{shape}: {err}");
+        }
     }
 }

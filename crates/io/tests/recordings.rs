@@ -87,6 +87,14 @@ fn truncated_and_corrupt_recordings_fail_with_the_file_named() {
             assert_fails_naming(&path);
         }
     }
+    // A bag header whose index position lies inside the header itself (rosbag would slice backwards).
+    let bag = std::fs::read(out.path().join("seq.bag")).unwrap();
+    let at = bag.windows(10).position(|w| w == b"index_pos=").expect("the bag header has index_pos") + 10;
+    let mut broken = bag.clone();
+    broken[at..at + 8].copy_from_slice(&100u64.to_le_bytes());
+    let path = out.path().join("index-in-header.bag");
+    std::fs::write(&path, broken).unwrap();
+    assert_fails_naming(&path);
 }
 
 fn image(stamp: f64, encoding: &str, data: &[u8]) -> Vec<u8> {

@@ -321,8 +321,9 @@ fn read_frames(
             break;
         }
         if schedule == Schedule::Realtime {
-            let due = Duration::from_secs_f64((dataset.timestamp(index) - t0).max(0.0));
-            if let Some(wait) = due.checked_sub(start.elapsed()) {
+            // A gap past Duration's range (a bogus timestamp centuries on) is not waited for.
+            let due = Duration::try_from_secs_f64((dataset.timestamp(index) - t0).max(0.0)).ok();
+            if let Some(wait) = due.and_then(|due| due.checked_sub(start.elapsed())) {
                 std::thread::sleep(wait);
             }
         }

@@ -4,7 +4,7 @@
 
 use std::path::Path;
 
-use matfusion_core::{Image, UNKNOWN_LABEL};
+use matfusion_core::{Image, NUM_MATERIALS, UNKNOWN_LABEL};
 use matfusion_synth::rng::Rng;
 use matfusion_synth::{Preset, Sequence, SynthConfig, TextureLibrary};
 use rayon::prelude::*;
@@ -106,6 +106,16 @@ pub fn load_label_folder(dir: &Path) -> Result<Vec<LabelledImage>, SegmentError>
                 labels.height(),
                 rgb.width(),
                 rgb.height()
+            )));
+        }
+        // Training gathers the loss at each label: a value outside the classes would index past them.
+        if let Some(i) = labels.data().iter().position(|&l| l as usize >= NUM_MATERIALS && l != UNKNOWN_LABEL) {
+            let (x, y) = (i as u32 % labels.width(), i as u32 / labels.width());
+            return Err(SegmentError::Data(format!(
+                "{}: label {} at pixel ({x}, {y}) is no material (0–{} or {UNKNOWN_LABEL} for unlabelled)",
+                label_path.display(),
+                labels.data()[i],
+                NUM_MATERIALS - 1
             )));
         }
         images.push(LabelledImage { rgb, labels });

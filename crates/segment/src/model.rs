@@ -20,6 +20,11 @@ use crate::nets::head::SkipLevel;
 use crate::nets::{Architecture, InputNormalisation, Network};
 use crate::{CrfRnn, CrfRnnConfig, SegmentError};
 
+/// The smallest network input a model card may ask for, pixels (VGG-16's five poolings need 32).
+pub const MIN_INPUT_SIZE: u32 = 32;
+/// The largest, pixels (a typo such as 50000 would allocate gigabytes before failing).
+pub const MAX_INPUT_SIZE: u32 = 4096;
+
 /// What a model file says about itself.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct ModelCard {
@@ -176,6 +181,12 @@ impl SegmentationModel {
     ) -> Result<Self, SegmentError> {
         if card.classes.is_empty() {
             return Err(SegmentError::Weights(format!("{name}: the model card lists no classes")));
+        }
+        if card.input_size.iter().any(|&v| !(MIN_INPUT_SIZE..=MAX_INPUT_SIZE).contains(&v)) {
+            return Err(SegmentError::Weights(format!(
+                "{name}: the model card's input_size {:?} is outside {MIN_INPUT_SIZE}–{MAX_INPUT_SIZE} pixels",
+                card.input_size
+            )));
         }
         let mut net = SegmentationNet::new(card.architecture, card.classes.len(), card.crf.clone(), device);
         if let Some(level) = card.skip_level {

@@ -21,7 +21,7 @@ use serde::{Deserialize, Serialize};
 use crate::data::{make_batch, Augmentation, LabelledImage, PatchData, PatchSet, SyntheticData, IGNORE};
 use crate::import::efficientnet::load_efficientnet_lite0;
 use crate::import::torch_legacy::read_legacy_checkpoint;
-use crate::model::{ModelCard, SegmentationModel, SegmentationNet};
+use crate::model::{ModelCard, SegmentationModel, SegmentationNet, MIN_INPUT_SIZE};
 use crate::nets::head::SkipLevel;
 use crate::nets::{Architecture, Network};
 use crate::{CrfRnn, CrfRnnConfig, SegmentError};
@@ -243,6 +243,19 @@ impl TrainConfig {
         }
         if self.stages.is_empty() {
             return bad("no training stages".into());
+        }
+        let too_small = |size: [u32; 2]| size.iter().any(|&v| v < MIN_INPUT_SIZE);
+        if let Some(p) = self.patches.as_ref().filter(|p| p.size < MIN_INPUT_SIZE) {
+            return bad(format!("[patches] size {} is below {MIN_INPUT_SIZE} pixels", p.size));
+        }
+        if too_small(self.crop) {
+            return bad(format!("crop {:?} is below {MIN_INPUT_SIZE} pixels", self.crop));
+        }
+        if let Some(d) = self.synthetic.as_ref().filter(|d| too_small(d.size)) {
+            return bad(format!("[synthetic] size {:?} is below {MIN_INPUT_SIZE} pixels", d.size));
+        }
+        if too_small(self.validation.size) {
+            return bad(format!("[validation] size {:?} is below {MIN_INPUT_SIZE} pixels", self.validation.size));
         }
         for s in &self.stages {
             if !(s.learning_rate.is_finite() && s.learning_rate > 0.0 && (0.0..1.0).contains(&s.momentum)) {
@@ -532,7 +545,8 @@ pub fn train(
         }
         throughput.push((
             stage.name.clone(),
-            ((stage.iterations - first) * config.batch_size) as f64 / started.elapsed().as_secs_f64().max(1e-9),
+            (stage.iterations.saturating_sub(first) * config.batch_size) as f64
+                / started.elapsed().as_secs_f64().max(1e-9),
         ));
     }
     let (scores, confusion) = match scores {

@@ -6,7 +6,7 @@ use std::sync::atomic::AtomicBool;
 use burn::module::Module;
 use burn::optim::{GradientsParams, SgdConfig};
 use burn::tensor::{Device, Int, Tensor, TensorData};
-use matfusion_segment::data::{make_batch, render_synthetic, SyntheticData};
+use matfusion_segment::data::{load_label_folder, make_batch, render_synthetic, SyntheticData};
 use matfusion_segment::train::{nll_loss, patch_nll_loss, train, TrainConfig, TrainingData};
 use matfusion_segment::{Architecture, ModelCard, SegmentationModel, SegmentationNet};
 use matfusion_synth::rng::Rng;
@@ -100,6 +100,34 @@ fn bad_model_files_are_refused_with_their_name() {
     std::fs::write(&weights, b"not safetensors").unwrap();
     let err = SegmentationModel::load(&weights.display().to_string(), &device).unwrap_err().to_string();
     assert!(err.contains("m.safetensors"), "{err}");
+    // A card whose input size would make a zero-sized or gigantic network input.
+    let net = SegmentationNet::new(Architecture::Lite, card.classes.len(), None, &device);
+    SegmentationModel { net, card }.save(&weights).unwrap();
+    assert!(SegmentationModel::load(&weights.display().to_string(), &device).is_ok());
+    let saved: ModelCard = toml::from_str(&std::fs::read_to_string(dir.path().join("m.toml")).unwrap()).unwrap();
+    for input_size in [[0, 48], [64, 100_000]] {
+        let edited = ModelCard { input_size, ..saved.clone() };
+        std::fs::write(dir.path().join("m.toml"), toml::to_string(&edited).unwrap()).unwrap();
+        let err = SegmentationModel::load(&weights.display().to_string(), &device).unwrap_err().to_string();
+        assert!(err.contains("m.safetensors") && err.contains("input_size"), "{input_size:?}: {err}");
+    }
+}
+
+#[test]
+fn label_folders_with_values_outside_the_materials_are_refused() {
+    let dir = tempfile::tempdir().unwrap();
+    std::fs::create_dir_all(dir.path().join("rgb")).unwrap();
+    std::fs::create_dir_all(dir.path().join("labels")).unwrap();
+    let rgb = matfusion_core::Image::filled(8, 6, 3, 100u8);
+    matfusion_io::images::write_png_u8(&dir.path().join("rgb/a.png"), &rgb).unwrap();
+    let mut labels = matfusion_core::Image::filled(8, 6, 1, 3u8);
+    labels.pixel_mut(0, 0)[0] = 255; // unlabelled: fine
+    matfusion_io::labels::write_label_png(&dir.path().join("labels/a.png"), &labels).unwrap();
+    assert_eq!(load_label_folder(dir.path()).unwrap().len(), 1);
+    labels.pixel_mut(5, 2)[0] = 30;
+    matfusion_io::labels::write_label_png(&dir.path().join("labels/a.png"), &labels).unwrap();
+    let err = load_label_folder(dir.path()).unwrap_err().to_string();
+    assert!(err.contains("a.png") && err.contains("label 30 at pixel (5, 2)"), "{err}");
 }
 
 #[test]

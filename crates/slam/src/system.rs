@@ -347,6 +347,14 @@ impl Slam {
     ) -> Result<Self, SlamError> {
         config.validate()?;
         camera.validate().map_err(|e| SlamError::Config(e.to_string()))?;
+        // Dense alignment needs a few rows and columns of neighbours at its finest level.
+        let min_side = 8u32 << config.pyramid.finest_level;
+        if camera.width < min_side || camera.height < min_side {
+            return Err(SlamError::Config(format!(
+                "camera image {}×{} is too small to track: at least {min_side}×{min_side} pixels with pyramid.finest_level {}",
+                camera.width, camera.height, config.pyramid.finest_level
+            )));
+        }
         let cached_pyramids = config.tracking.cached_pyramids;
         let undistort = (config.undistort && !camera.distortion.is_zero()).then(|| UndistortMap::new(&camera));
         Ok(Slam {
@@ -911,5 +919,22 @@ impl Slam {
             self.optimise()?;
         }
         Ok(loops)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn cameras_too_small_or_invalid_for_tracking_are_configuration_errors() {
+        let camera = |w, h| PinholeCamera::new(w, h, 50.0, 50.0, w as f64 / 2.0, h as f64 / 2.0);
+        assert!(Slam::new(SlamConfig::default(), camera(64, 48)).is_ok());
+        for (w, h) in [(1, 1), (8, 480), (640, 12)] {
+            let err = Slam::new(SlamConfig::default(), camera(w, h)).err().map(|e| e.to_string()).unwrap_or_default();
+            assert!(err.contains("too small to track"), "{w}×{h}: {err}");
+        }
+        let err = Slam::new(SlamConfig::default(), camera(640, 480_000)).err().map(|e| e.to_string());
+        assert!(err.is_some_and(|e| e.contains("larger than")));
     }
 }

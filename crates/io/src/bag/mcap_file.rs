@@ -50,6 +50,23 @@ impl McapLog {
         })?;
         let mut chunks = summary.chunk_indexes.clone();
         chunks.sort_by_key(|c| c.chunk_start_offset);
+        // mcap slices the file at each index's chunk without checking it: a chunk record is at least its opcode
+        // and length (9 bytes) and must end inside the file.
+        let outside = |c: &mcap::records::ChunkIndex| {
+            c.chunk_length < 9
+                || c.chunk_start_offset.checked_add(c.chunk_length).is_none_or(|end| end > map.len() as u64)
+        };
+        if let Some(c) = chunks.iter().find(|c| outside(c)) {
+            return Err(Error::format(
+                path,
+                format!(
+                    "corrupt MCAP summary: chunk at {} of {} bytes in a {}-byte file",
+                    c.chunk_start_offset,
+                    c.chunk_length,
+                    map.len()
+                ),
+            ));
+        }
         let messages = summary.stats.as_ref().map_or(0, |s| s.message_count);
         if chunks.is_empty() && messages > 0 {
             return Err(Error::format(

@@ -132,8 +132,10 @@ impl<'a> ImageMessage<'a> {
                 return Err(format!("colour encoding `{other}` is not supported (rgb8, bgr8, rgba8, bgra8, mono8)"))
             }
         };
-        let mut pixels = Vec::with_capacity(3 * (self.width * self.height) as usize);
-        for row in self.rows(size)? {
+        // rows() first: it checks the sizes against the data, so the capacity is bounded by the message.
+        let rows = self.rows(size)?;
+        let mut pixels = Vec::with_capacity(3 * self.width as usize * self.height as usize);
+        for row in rows {
             for px in row.chunks_exact(size) {
                 pixels.extend(order.iter().map(|&c| px[c]));
             }
@@ -144,7 +146,9 @@ impl<'a> ImageMessage<'a> {
     /// The depth image as raw units and the units per metre: `16UC1`/`mono16` are millimetres (REP 118); `32FC1`
     /// metres are stored at TUM's 1/5000 m (NaN and non-positive become 0, i.e. no depth).
     pub fn to_depth(&self) -> Result<(Image<u16>, f32), String> {
-        let mut raw = Vec::with_capacity((self.width * self.height) as usize);
+        // Sized like the data's rows, checked by rows() before anything is pushed (the product in usize: no
+        // u32 overflow for a bogus header).
+        let mut raw = Vec::with_capacity((self.width as usize * self.height as usize).min(self.data.len()));
         let scale = match self.encoding.as_str() {
             "16UC1" | "mono16" => {
                 for row in self.rows(2)? {

@@ -48,17 +48,22 @@ fn checked_index_position(path: &Path) -> Result<u64> {
     if !head.starts_with(MAGIC) {
         return Err(Error::format(path, "not a ROS 1 bag (version 2.0 header missing)"));
     }
+    let length_at = |at: usize| head.get(at..at + 4).map(|b| u32::from_le_bytes([b[0], b[1], b[2], b[3]]) as u64);
+    let fields_len = length_at(MAGIC.len()).ok_or_else(|| Error::format(path, "bag header is truncated"))? as usize;
     let fields = head
-        .get(MAGIC.len()..MAGIC.len() + 4)
-        .map(|b| u32::from_le_bytes([b[0], b[1], b[2], b[3]]) as usize)
-        .and_then(|n| head.get(MAGIC.len() + 4..MAGIC.len() + 4 + n))
+        .get(MAGIC.len() + 4..MAGIC.len() + 4 + fields_len)
+        .ok_or_else(|| Error::format(path, "bag header is truncated"))?;
+    // The records start after the header record (its fields, then its padding as data): an index position
+    // inside it would make the record section end before it starts.
+    let records_start = length_at(MAGIC.len() + 4 + fields_len)
+        .map(|padding| (MAGIC.len() + 8 + fields_len) as u64 + padding)
         .ok_or_else(|| Error::format(path, "bag header is truncated"))?;
     let index_pos = header_fields(fields)
         .find(|(name, _)| *name == b"index_pos")
         .and_then(|(_, v)| <[u8; 8]>::try_from(v).ok())
         .map(u64::from_le_bytes)
         .ok_or_else(|| Error::format(path, "bag header has no index_pos"))?;
-    if index_pos == 0 || index_pos > file_len {
+    if index_pos < records_start || index_pos > file_len {
         return Err(Error::format(
             path,
             format!("bag is not indexed or is truncated (index at {index_pos}, file {file_len} bytes): `rosbag reindex` repairs it"),

@@ -393,8 +393,11 @@ pub fn read_legacy_state_dict(bytes: &[u8], path: &str) -> Result<HashMap<String
         let len = count
             .checked_mul(storage_element_size(&object, &key))
             .ok_or_else(|| fail("storage size overflows".into()))?;
-        if pos + len > bytes.len() {
-            return Err(fail(format!("storage {key} is truncated ({} bytes missing)", pos + len - bytes.len())));
+        if pos.checked_add(len).is_none_or(|end| end > bytes.len()) {
+            return Err(fail(format!(
+                "storage {key} is truncated ({len} bytes from offset {pos}, file {})",
+                bytes.len()
+            )));
         }
         storages.insert(key, (pos, count));
         pos += len;
@@ -414,7 +417,10 @@ pub fn read_legacy_state_dict(bytes: &[u8], path: &str) -> Result<HashMap<String
             continue;
         }
         let &(start, count) = storages.get(&t.key).ok_or_else(|| fail(format!("{name}: storage {} missing", t.key)))?;
-        let values = gather_strided(&bytes[start..start + count * 4], &t)
+        // A storage sized by another tensor's smaller dtype may hold fewer than `count` f32s.
+        let storage = count.checked_mul(4).and_then(|n| bytes.get(start..start.checked_add(n)?));
+        let values = storage
+            .and_then(|storage| gather_strided(storage, &t))
             .ok_or_else(|| fail(format!("{name}: shape {:?} / strides {:?} exceed its storage", t.shape, t.stride)))?;
         tensors.insert(name, HostTensor { shape: t.shape.clone(), values });
     }
@@ -445,12 +451,14 @@ fn dtype_size(dtype: &str) -> usize {
 
 /// Copies a strided f32 view into row-major order; `None` when an index falls outside the storage.
 fn gather_strided(storage: &[u8], t: &TensorRef) -> Option<Vec<f32>> {
-    let numel: usize = t.shape.iter().product();
+    let numel = t.shape.iter().try_fold(1usize, |n, &d| n.checked_mul(d))?;
     let elements = storage.len() / 4;
-    let mut values = Vec::with_capacity(numel);
+    // Every element is read from the storage, so a shape larger than it (possible only with zero strides) is not
+    // allocated up front.
+    let mut values = Vec::with_capacity(numel.min(elements));
     let mut index = vec![0usize; t.shape.len()];
     for _ in 0..numel {
-        let at = t.offset + index.iter().zip(&t.stride).map(|(i, s)| i * s).sum::<usize>();
+        let at = index.iter().zip(&t.stride).try_fold(t.offset, |at, (i, s)| at.checked_add(i.checked_mul(*s)?))?;
         if at >= elements {
             return None;
         }
