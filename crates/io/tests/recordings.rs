@@ -95,6 +95,19 @@ fn truncated_and_corrupt_recordings_fail_with_the_file_named() {
     let path = out.path().join("index-in-header.bag");
     std::fs::write(&path, broken).unwrap();
     assert_fails_naming(&path);
+    // MCAP chunk indexes that point outside the file or are shorter than a record (mcap would slice with them).
+    let good = std::fs::read(out.path().join("seq.mcap")).unwrap();
+    let summary = mcap::Summary::read(&good).unwrap().unwrap();
+    let first = &summary.chunk_indexes[0];
+    let pattern = [first.chunk_start_offset.to_le_bytes(), first.chunk_length.to_le_bytes()].concat();
+    let at = good.windows(16).position(|w| w == pattern).expect("the summary indexes the first chunk") + 8;
+    for (label, length) in [("short-chunk-index", 5u64), ("chunk-index-past-the-end", 1 << 40)] {
+        let mut broken = good.clone();
+        broken[at..at + 8].copy_from_slice(&length.to_le_bytes());
+        let path = out.path().join(format!("{label}.mcap"));
+        std::fs::write(&path, broken).unwrap();
+        assert_fails_naming(&path);
+    }
 }
 
 fn image(stamp: f64, encoding: &str, data: &[u8]) -> Vec<u8> {
