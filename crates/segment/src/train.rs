@@ -238,8 +238,8 @@ impl TrainConfig {
     /// Checks the settings that would otherwise fail deep inside training.
     pub fn validate(&self) -> Result<(), SegmentError> {
         let bad = |m: String| Err(SegmentError::Data(m));
-        if self.batch_size == 0 || self.crop.contains(&0) {
-            return bad(format!("batch size {} and crop {:?} must be positive", self.batch_size, self.crop));
+        if self.batch_size == 0 {
+            return bad("batch size must be positive".into());
         }
         if self.stages.is_empty() {
             return bad("no training stages".into());
