@@ -1,7 +1,8 @@
 //! SLAM figures: real TUM fr1/rpy head side by side with Open3D's RGB-D odometry (same frames, same run, when the
 //! bench venv exists), synthetic loops with and without loop closure, and the pose-graph solve time at 1000
 //! keyframes. Run: `cargo bench -p matfusion-slam --bench slam` (prints `key: value` lines).
-//! `SLAM_BENCH=tum,synth,graph` picks parts; `SLAM_BENCH_PEER=0` skips Open3D; `SLAM_BENCH_FRAMES=600` sets the
+//! `stages` times each front-end stage per frame on the TUM frames (median ms, on the calling thread's pool).
+//! `SLAM_BENCH=tum,synth,graph,stages` picks parts; `SLAM_BENCH_PEER=0` skips Open3D; `SLAM_BENCH_FRAMES=600` sets the
 //! synthetic length, `SLAM_BENCH_SEEDS=31,32` the synthetic rooms.
 
 use std::path::{Path, PathBuf};
@@ -224,7 +225,95 @@ fn graph() {
     );
 }
 
+/// Median milliseconds of `f` over `repeats` runs.
+fn median_ms<T>(repeats: usize, mut f: impl FnMut() -> T) -> f64 {
+    let mut times: Vec<f64> = (0..repeats)
+        .map(|_| {
+            let start = Instant::now();
+            std::hint::black_box(f());
+            start.elapsed().as_secs_f64() * 1e3
+        })
+        .collect();
+    times.sort_by(f64::total_cmp);
+    times[times.len() / 2]
+}
+
+/// Per-stage time of the front end on consecutive TUM frames: undistortion, pyramid, ORB, matching, RANSAC and
+/// one dense alignment, each the median over frame pairs; on 1 thread (CPU cost) and on the default pool.
+fn stages() {
+    use matfusion_slam::features::{grey_of, FeatureExtractor, OrbConfig, OrbExtractor};
+    use matfusion_slam::icp::{align, IcpConfig};
+    use matfusion_slam::keyframe::lift_features;
+    use matfusion_slam::matching::{match_mutual, MatchConfig};
+    use matfusion_slam::pyramid::{FramePyramid, PyramidConfig};
+    use matfusion_slam::ransac::{ransac_rigid, RansacConfig};
+
+    let dir = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../../shared/data/tum_fr1_rpy_head");
+    let Ok(dataset) = open_dataset(&dir, &DatasetConfig::default()) else {
+        println!("stages: skipped ({} missing)", dir.display());
+        return;
+    };
+    let pairs = 20;
+    let map = matfusion_core::frame::UndistortMap::new(&dataset.header().camera);
+    let camera = dataset.header().camera.undistorted();
+    let (pyramid_config, icp_config) = (PyramidConfig::default(), IcpConfig::default());
+    let orb = OrbExtractor::new(&OrbConfig::default());
+    let raw: Vec<RgbdFrame> = (0..=pairs).map(|i| dataset.frame(i * 5).expect("frame")).collect();
+    let run = |threads: usize| {
+        let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().expect("pool");
+        pool.install(|| {
+            let undistorted: Vec<RgbdFrame> = raw
+                .iter()
+                .map(|f| RgbdFrame {
+                    colour: map.remap_colour(&f.colour),
+                    depth: matfusion_core::DepthImage { raw: map.remap_depth(&f.depth.raw), scale: f.depth.scale },
+                    camera,
+                    ..f.clone()
+                })
+                .collect();
+            let pyramids: Vec<_> = undistorted.iter().map(|f| FramePyramid::new(f, &pyramid_config)).collect();
+            let features: Vec<_> = undistorted
+                .iter()
+                .map(|f| orb.extract(&grey_of(&f.colour), f.colour.width(), f.colour.height()).expect("orb"))
+                .collect();
+            let points: Vec<_> =
+                undistorted.iter().zip(&features).map(|(f, k)| lift_features(k, f, &camera, &pyramid_config)).collect();
+            let mut times = [0.0f64; 7];
+            let mut all: Vec<[f64; 7]> = Vec::new();
+            for i in 0..pairs {
+                let f = &raw[i + 1];
+                times[0] = median_ms(3, || map.remap_colour(&f.colour));
+                times[1] = median_ms(3, || map.remap_depth(&f.depth.raw));
+                times[2] = median_ms(3, || FramePyramid::new(&undistorted[i + 1], &pyramid_config));
+                let u = &undistorted[i + 1];
+                times[3] = median_ms(3, || orb.extract(&grey_of(&u.colour), u.colour.width(), u.colour.height()));
+                let matches = match_mutual(&features[i], &features[i + 1], &MatchConfig::default());
+                times[4] = median_ms(3, || match_mutual(&features[i], &features[i + 1], &MatchConfig::default()));
+                let (source, target): (Vec<_>, Vec<_>) =
+                    matches.iter().filter_map(|m| Some((points[i + 1][m.train]?, points[i][m.query]?))).unzip();
+                let fit = ransac_rigid(&source, &target, &RansacConfig::default());
+                times[5] = median_ms(3, || ransac_rigid(&source, &target, &RansacConfig::default()));
+                let initial = fit.map_or(Pose::identity(), |f| f.target_from_source);
+                times[6] = median_ms(3, || align(&pyramids[i], &pyramids[i + 1], &initial, &icp_config));
+                all.push(times);
+            }
+            let names = ["remap_colour", "remap_depth", "pyramid", "orb", "match_mutual", "ransac", "align"];
+            for (k, name) in names.iter().enumerate() {
+                let mut v: Vec<f64> = all.iter().map(|t| t[k]).collect();
+                v.sort_by(f64::total_cmp);
+                println!("stages_{threads}t_{name}_ms: {:.3}", v[v.len() / 2]);
+            }
+        });
+    };
+    println!("stages_load_average_at_start: {}", load_average());
+    run(1);
+    run(rayon::current_num_threads());
+}
+
 fn main() {
+    if wanted("stages") {
+        stages();
+    }
     if wanted("graph") {
         graph();
     }

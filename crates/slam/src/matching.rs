@@ -64,24 +64,64 @@ fn passes(config: &MatchConfig, best: u32, second: u32) -> bool {
     best <= config.max_distance && (second == u32::MAX || (best as f32) < config.ratio * second as f32)
 }
 
-/// Brute-force matches that pass the ratio test in both directions and are each other's nearest neighbours.
+/// Query rows per parallel task of [`match_mutual`]: each task keeps its own column minima (one entry per train
+/// descriptor), so larger blocks mean fewer of them to merge.
+const MUTUAL_BLOCK: usize = 64;
+
+/// One row block of [`match_mutual`]: each row's (best column, best, second-best distance), and each column's
+/// (best distance, row) within the block.
+type BlockBest = (Vec<(usize, u32, u32)>, Vec<(u32, usize)>);
+
+/// Brute-force matches that pass the ratio test (query side) and are each other's nearest neighbours. One pass over
+/// the distance matrix: each row's best two and each column's best are found together (the column minima of the
+/// row blocks are merged in row order, so ties go to the lowest index as a column scan would).
 pub fn match_mutual(query: &Features, train: &Features, config: &MatchConfig) -> Vec<Match> {
     let (q, t) = (&query.descriptors, &train.descriptors);
     if q.is_empty() || t.is_empty() {
         return Vec::new();
     }
-    let forward: Vec<_> = q.par_iter().map(|d| best_two(d, t, 0..t.len())).collect();
-    let backward: Vec<_> = t.par_iter().map(|d| best_two(d, q, 0..q.len()).map(|b| b.0)).collect();
-    forward
-        .iter()
+    let blocks: Vec<BlockBest> = q
+        .par_chunks(MUTUAL_BLOCK)
         .enumerate()
-        .filter_map(|(i, found)| {
-            let (j, best, second) = (*found)?;
-            (passes(config, best, second) && backward[j] == Some(i)).then_some(Match {
-                query: i,
-                train: j,
-                distance: best,
-            })
+        .map(|(block, rows)| {
+            let mut column_best = vec![(u32::MAX, usize::MAX); t.len()];
+            let row_best = rows
+                .iter()
+                .enumerate()
+                .map(|(k, d)| {
+                    let i = block * MUTUAL_BLOCK + k;
+                    let mut best = (usize::MAX, u32::MAX, u32::MAX);
+                    for (j, (e, column)) in t.iter().zip(&mut column_best).enumerate() {
+                        let dist = hamming(d, e);
+                        if dist < best.1 {
+                            best = (j, dist, best.1);
+                        } else if dist < best.2 {
+                            best.2 = dist;
+                        }
+                        if dist < column.0 {
+                            *column = (dist, i);
+                        }
+                    }
+                    best
+                })
+                .collect();
+            (row_best, column_best)
+        })
+        .collect();
+    let mut backward = vec![(u32::MAX, usize::MAX); t.len()];
+    for (_, columns) in &blocks {
+        for (b, &c) in backward.iter_mut().zip(columns) {
+            if c.0 < b.0 {
+                *b = c;
+            }
+        }
+    }
+    blocks
+        .iter()
+        .flat_map(|(rows, _)| rows)
+        .enumerate()
+        .filter_map(|(i, &(j, best, second))| {
+            (passes(config, best, second) && backward[j].1 == i).then_some(Match { query: i, train: j, distance: best })
         })
         .collect()
 }
@@ -181,6 +221,36 @@ mod tests {
         b[31] = 0x80;
         assert_eq!(hamming(&a, &b), 4);
         assert_eq!(hamming(&b, &b), 0);
+    }
+
+    #[test]
+    fn one_pass_mutual_matching_equals_matching_in_both_directions() {
+        // Rows 200–299 repeat rows 0–99 (ties between row blocks for the column minima); the train set holds
+        // copies of 150 of them with 0–19 bits flipped, and 50 unrelated descriptors.
+        let query = features(&(0..300).map(|i| i % 200).collect::<Vec<_>>());
+        let mut train = features(&(0..150).chain(1000..1050).collect::<Vec<_>>());
+        for (j, d) in train.descriptors.iter_mut().enumerate().take(150) {
+            for bit in 0..j % 20 {
+                d[bit * 3 % 32] ^= 1 << (bit % 8);
+            }
+        }
+        let config = MatchConfig::default();
+        let (q, t) = (&query.descriptors, &train.descriptors);
+        let backward: Vec<usize> = t.iter().map(|d| best_two(d, q, 0..q.len()).map_or(usize::MAX, |b| b.0)).collect();
+        let expected: Vec<Match> = q
+            .iter()
+            .enumerate()
+            .filter_map(|(i, d)| {
+                let (j, best, second) = best_two(d, t, 0..t.len())?;
+                (passes(&config, best, second) && backward[j] == i).then_some(Match {
+                    query: i,
+                    train: j,
+                    distance: best,
+                })
+            })
+            .collect();
+        assert!(expected.len() >= 100, "the case must have matches: {}", expected.len());
+        assert_eq!(match_mutual(&query, &train, &config), expected);
     }
 
     #[test]

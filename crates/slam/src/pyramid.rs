@@ -110,16 +110,23 @@ struct Raster {
 }
 
 /// Depth of a 2×2 block: the mean of its valid values on the nearest surface (values farther than the edge ratio
-/// behind the nearest are another surface and are dropped); 0 when none is valid.
+/// behind the nearest are another surface and are dropped); 0 when none is valid. Written without early exits so
+/// that the row loops around it compile to straight-line code.
 #[inline]
 fn block_depth(block: [f32; 4], edge_depth_ratio: f32) -> f32 {
-    let nearest = block.iter().copied().filter(|&z| z > 0.0).fold(f32::INFINITY, f32::min);
-    if !nearest.is_finite() {
-        return 0.0;
-    }
+    let nearest = block.iter().fold(f32::INFINITY, |m, &z| if z > 0.0 { m.min(z) } else { m });
     let limit = nearest * (1.0 + edge_depth_ratio);
-    let (sum, count) = block.iter().filter(|&&z| z > 0.0 && z <= limit).fold((0.0, 0), |(s, c), &z| (s + z, c + 1));
-    sum / count as f32
+    let (mut sum, mut count) = (0.0f32, 0u32);
+    for z in block {
+        let kept = z > 0.0 && z <= limit;
+        sum += if kept { z } else { 0.0 };
+        count += kept as u32;
+    }
+    if count == 0 {
+        0.0
+    } else {
+        sum / count as f32
+    }
 }
 
 #[inline]
@@ -148,16 +155,18 @@ impl Raster {
     fn of_frame_halved(frame: &RgbdFrame, config: &PyramidConfig) -> Self {
         let full = frame.depth.width() as usize;
         let (width, height) = (full / 2, frame.depth.height() as usize / 2);
-        let (raw, colour) = (frame.depth.raw.data(), frame.colour.data());
+        let (raw, colour, scale) = (frame.depth.raw.data(), frame.colour.data(), frame.depth.scale);
         let mut depth = vec![0.0; width * height];
         let mut intensity = vec![0.0; width * height];
         depth.par_chunks_mut(width).zip(intensity.par_chunks_mut(width)).enumerate().for_each(|(y, (drow, irow))| {
-            for x in 0..width {
-                let top = 2 * y * full + 2 * x;
-                let block = [top, top + 1, top + full, top + full + 1];
-                drow[x] =
-                    block_depth(block.map(|i| metres(raw[i], frame.depth.scale, config)), config.edge_depth_ratio);
-                irow[x] = block.iter().map(|&i| grey(&colour[3 * i..3 * i + 3])).sum::<f32>() * 0.25;
+            let (top, bottom) = (&raw[2 * y * full..][..full], &raw[(2 * y + 1) * full..][..full]);
+            let (ctop, cbottom) = (&colour[6 * y * full..][..3 * full], &colour[3 * (2 * y + 1) * full..][..3 * full]);
+            let depth_pairs = top.chunks_exact(2).zip(bottom.chunks_exact(2));
+            let colour_pairs = ctop.chunks_exact(6).zip(cbottom.chunks_exact(6));
+            for ((z, i), ((t, b), (ct, cb))) in drow.iter_mut().zip(irow).zip(depth_pairs.zip(colour_pairs)) {
+                let m = |r: u16| metres(r, scale, config);
+                *z = block_depth([m(t[0]), m(t[1]), m(b[0]), m(b[1])], config.edge_depth_ratio);
+                *i = (grey(&ct[..3]) + grey(&ct[3..]) + grey(&cb[..3]) + grey(&cb[3..])) * 0.25;
             }
         });
         Raster { width, height, depth, intensity }
@@ -190,45 +199,71 @@ impl Raster {
                 }
             }
         });
-        let continuous = |a: &Vector3<f32>, b: &Vector3<f32>| {
-            a.z > 0.0 && b.z > 0.0 && (a.z - b.z).abs() <= edge_depth_ratio * a.z.min(b.z) * 2.0
-        };
-        let normal_at = |i: usize| {
-            let p = &points[i];
-            let (l, r, u, d) = (&points[i - 1], &points[i + 1], &points[i - w], &points[i + w]);
-            if p.z <= 0.0 || !(continuous(l, r) && continuous(u, d) && continuous(l, p) && continuous(u, p)) {
-                return Vector3::zeros();
-            }
-            let n = (r - l).cross(&(d - u));
-            let norm = n.norm();
-            if norm <= 0.0 {
-                return Vector3::zeros();
-            }
-            // Orient towards the camera (the point's ray points away from it).
-            let n = n / norm;
-            if n.dot(p) > 0.0 {
-                -n
-            } else {
-                n
-            }
-        };
-        // Normals and gradients need the neighbours: the border rows and columns keep zeros.
+        // Normals and gradients need the neighbours: the border rows and columns keep zeros. Each interior row is
+        // computed from slices of the rows above and below, without branches (the checks are combined as masks).
         let mut normals = vec![Vector3::zeros(); w * h];
         let mut gradient = vec![[0.0; 2]; w * h];
         if w >= 3 && h >= 3 {
             let intensity = &self.intensity;
+            let points = &points;
             normals.par_chunks_mut(w).zip(gradient.par_chunks_mut(w)).enumerate().skip(1).take(h - 2).for_each(
                 |(y, (nrow, grow))| {
-                    for x in 1..w - 1 {
-                        let i = y * w + x;
-                        nrow[x] = normal_at(i);
-                        grow[x] =
-                            [0.5 * (intensity[i + 1] - intensity[i - 1]), 0.5 * (intensity[i + w] - intensity[i - w])];
+                    let (up, mid, down) = rows(points, w, y);
+                    let interior = mid.windows(3).zip(&up[1..]).zip(&down[1..]);
+                    for (n, ((m, u), d)) in nrow[1..w - 1].iter_mut().zip(interior) {
+                        *n = normal(m[0], m[1], m[2], *u, *d, edge_depth_ratio);
+                    }
+                    let (up, mid, down) = rows(intensity, w, y);
+                    let interior = mid.windows(3).zip(&up[1..]).zip(&down[1..]);
+                    for (g, ((m, u), d)) in grow[1..w - 1].iter_mut().zip(interior) {
+                        *g = [0.5 * (m[2] - m[0]), 0.5 * (d - u)];
                     }
                 },
             );
         }
         Level { width: w, height: h, camera, points, normals, intensity: self.intensity, gradient }
+    }
+}
+
+/// Rows `y - 1`, `y` and `y + 1` of a `w`-wide image.
+#[inline]
+fn rows<T>(image: &[T], w: usize, y: usize) -> (&[T], &[T], &[T]) {
+    (&image[(y - 1) * w..y * w], &image[y * w..(y + 1) * w], &image[(y + 1) * w..(y + 2) * w])
+}
+
+/// Whether two neighbouring points lie on one surface: both valid, depths within twice the edge ratio.
+#[inline]
+fn continuous(a: &Vector3<f32>, b: &Vector3<f32>, edge_depth_ratio: f32) -> bool {
+    (a.z > 0.0) & (b.z > 0.0) & ((a.z - b.z).abs() <= edge_depth_ratio * a.z.min(b.z) * 2.0)
+}
+
+/// The unit normal at `p` from its left, right, upper and lower neighbours, oriented towards the camera; zero when
+/// `p` is invalid, a neighbour pair crosses a depth edge, or the neighbours are degenerate.
+#[inline]
+fn normal(
+    l: Vector3<f32>,
+    p: Vector3<f32>,
+    r: Vector3<f32>,
+    u: Vector3<f32>,
+    d: Vector3<f32>,
+    edge_depth_ratio: f32,
+) -> Vector3<f32> {
+    let e = edge_depth_ratio;
+    let n = (r - l).cross(&(d - u));
+    let norm = n.norm();
+    let valid = (p.z > 0.0)
+        & continuous(&l, &r, e)
+        & continuous(&u, &d, e)
+        & continuous(&l, &p, e)
+        & continuous(&u, &p, e)
+        & (norm > 0.0);
+    // The point's ray points away from the camera.
+    let n = n / norm;
+    let n = if n.dot(&p) > 0.0 { -n } else { n };
+    if valid {
+        n
+    } else {
+        Vector3::zeros()
     }
 }
 

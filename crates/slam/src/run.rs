@@ -33,6 +33,11 @@ impl RunReport {
         t[t.len() / 2] * 1e3
     }
 
+    /// Mean tracking time per frame, milliseconds (keyframes, loop closures and optimisations included).
+    pub fn mean_ms(&self) -> f64 {
+        self.frame_seconds.iter().sum::<f64>() * 1e3 / self.frame_seconds.len().max(1) as f64
+    }
+
     /// Frames per second over the whole run, reading included.
     pub fn fps(&self) -> f64 {
         self.frame_seconds.len() as f64 / self.total_seconds.max(1e-9)

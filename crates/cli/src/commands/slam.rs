@@ -94,6 +94,9 @@ fn print_report(report: &RunReport) {
     println!("lost_frames: {}", s.lost_frames);
     println!("skipped_frames: {}", s.skipped_frames);
     println!("relocalisations: {}", s.relocalisations);
+    println!("ransac_initialised: {}", s.ransac_initialised);
+    println!("cross_checks: {}", s.cross_checks);
     println!("ms_per_frame: {:.2}", report.median_ms());
+    println!("ms_per_frame_mean: {:.2}", report.mean_ms());
     println!("fps: {:.1}", report.fps());
 }
