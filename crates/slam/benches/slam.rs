@@ -225,15 +225,22 @@ fn graph() {
     );
 }
 
-/// Median milliseconds of `f` over `repeats` runs.
+/// Median milliseconds of `f` over `repeats` runs. Each result is dropped only after the next run, as a tracker
+/// drops the previous frame's data while it works on the next: freed buffers are then reused. (Dropping each result
+/// at once lets the allocator return its pages to the system and fault them in again on the next run, which on this
+/// virtual machine made the pyramid look 2.6× slower than it is in a run.)
 fn median_ms<T>(repeats: usize, mut f: impl FnMut() -> T) -> f64 {
+    let mut previous = None;
     let mut times: Vec<f64> = (0..repeats)
         .map(|_| {
             let start = Instant::now();
-            std::hint::black_box(f());
-            start.elapsed().as_secs_f64() * 1e3
+            let result = std::hint::black_box(f());
+            let ms = start.elapsed().as_secs_f64() * 1e3;
+            previous = Some(result);
+            ms
         })
         .collect();
+    drop(previous);
     times.sort_by(f64::total_cmp);
     times[times.len() / 2]
 }
@@ -282,19 +289,19 @@ fn stages() {
             let mut all: Vec<[f64; 7]> = Vec::new();
             for i in 0..pairs {
                 let f = &raw[i + 1];
-                times[0] = median_ms(3, || map.remap_colour(&f.colour));
-                times[1] = median_ms(3, || map.remap_depth(&f.depth.raw));
-                times[2] = median_ms(3, || FramePyramid::new(&undistorted[i + 1], &pyramid_config));
+                times[0] = median_ms(7, || map.remap_colour(&f.colour));
+                times[1] = median_ms(7, || map.remap_depth(&f.depth.raw));
+                times[2] = median_ms(7, || FramePyramid::new(&undistorted[i + 1], &pyramid_config));
                 let u = &undistorted[i + 1];
-                times[3] = median_ms(3, || orb.extract(&grey_of(&u.colour), u.colour.width(), u.colour.height()));
+                times[3] = median_ms(7, || orb.extract(&grey_of(&u.colour), u.colour.width(), u.colour.height()));
                 let matches = match_mutual(&features[i], &features[i + 1], &MatchConfig::default());
-                times[4] = median_ms(3, || match_mutual(&features[i], &features[i + 1], &MatchConfig::default()));
+                times[4] = median_ms(7, || match_mutual(&features[i], &features[i + 1], &MatchConfig::default()));
                 let (source, target): (Vec<_>, Vec<_>) =
                     matches.iter().filter_map(|m| Some((points[i + 1][m.train]?, points[i][m.query]?))).unzip();
                 let fit = ransac_rigid(&source, &target, &RansacConfig::default());
-                times[5] = median_ms(3, || ransac_rigid(&source, &target, &RansacConfig::default()));
+                times[5] = median_ms(7, || ransac_rigid(&source, &target, &RansacConfig::default()));
                 let initial = fit.map_or(Pose::identity(), |f| f.target_from_source);
-                times[6] = median_ms(3, || align(&pyramids[i], &pyramids[i + 1], &initial, &icp_config));
+                times[6] = median_ms(7, || align(&pyramids[i], &pyramids[i + 1], &initial, &icp_config));
                 all.push(times);
             }
             let names = ["remap_colour", "remap_depth", "pyramid", "orb", "match_mutual", "ransac", "align"];
