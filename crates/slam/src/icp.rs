@@ -185,13 +185,12 @@ impl RowSums {
     }
 }
 
+/// Huber weight `min(1, k / |e|)`, written without a branch: the residuals fall on both sides of `k` at random, and
+/// the mispredicted branch cost more than the division done for every residual. (`f32::min` returns 1 for the NaN
+/// of 0 / 0, as the branch did for `|e| ≤ k`.)
+#[inline]
 fn huber(e: f32, k: f32) -> f32 {
-    let a = e.abs();
-    if a <= k {
-        1.0
-    } else {
-        k / a
-    }
+    (k / e.abs()).min(1.0)
 }
 
 /// `[v, q × v]`: the Jacobian row of `v · q` under a left perturbation `q ← exp(δ) q`, `δ = [ρ; ω]`.
