@@ -50,34 +50,8 @@ enum Command {
     Synth(commands::synth::Args),
 }
 
-/// Makes glibc keep freed memory for reuse instead of handing it back to the kernel.
-///
-/// By default glibc serves blocks above a threshold that adapts between 128 KiB and 32 MiB with their own mappings,
-/// unmaps them when freed, and trims free memory above 128 KiB–64 MiB off the heap's top: the buffers of every frame
-/// (images, pyramids, network activations, CRF marginals) then come back as fresh pages that fault in one by one.
-/// Serving everything below 256 MiB from the heap and trimming only past 1 GiB of free memory halves the page
-/// faults of `matfusion run` on TUM fr1/rpy and cuts its CPU time by about a tenth at the same peak memory (the
-/// README's measurements, 2026-12-20). Both are set: setting one turns glibc's adaptation of the other off (the
-/// trim threshold alone gave five times the faults).
-#[cfg(all(target_os = "linux", target_env = "gnu"))]
-fn keep_freed_memory() {
-    const MMAP_THRESHOLD: libc::c_int = 256 << 20;
-    const TRIM_THRESHOLD: libc::c_int = 1 << 30;
-    // SAFETY: mallopt only changes allocator parameters; it is called before any other thread exists.
-    let set = unsafe {
-        libc::mallopt(libc::M_MMAP_THRESHOLD, MMAP_THRESHOLD) == 1
-            && libc::mallopt(libc::M_TRIM_THRESHOLD, TRIM_THRESHOLD) == 1
-    };
-    if !set {
-        tracing::debug!("glibc refused the allocator settings; running with its defaults");
-    }
-}
-
-#[cfg(not(all(target_os = "linux", target_env = "gnu")))]
-fn keep_freed_memory() {}
-
 fn main() -> ExitCode {
-    keep_freed_memory();
+    matfusion_core::memory::keep_freed_memory();
     tracing_subscriber::fmt()
         .with_env_filter(tracing_subscriber::EnvFilter::try_from_env("MATFUSION_LOG").unwrap_or_else(|_| "warn".into()))
         .with_writer(std::io::stderr)

@@ -11,6 +11,7 @@ pub mod error;
 pub mod frame;
 pub mod image;
 pub mod material;
+pub mod memory;
 pub mod probabilities;
 pub mod se3;
 pub mod trajectory;

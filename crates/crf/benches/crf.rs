@@ -82,6 +82,8 @@ fn peer(w: usize, h: usize) -> Option<(f64, f64, f64)> {
 }
 
 fn main() {
+    // As the `matfusion` tool runs (see `matfusion_core::memory`).
+    println!("allocator_keeps_freed_memory: {}", matfusion_core::memory::keep_freed_memory());
     let sizes = std::env::var("CRF_BENCH_SIZES").unwrap_or_else(|_| "640x480,500x500,320x240,224x224".into());
     let threads = rayon::current_num_threads();
     println!("threads: {threads}");

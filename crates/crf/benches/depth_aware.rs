@@ -39,6 +39,8 @@ fn smooth_noise(seed: u64, w: usize, h: usize, radius: usize) -> Vec<f32> {
 }
 
 fn main() {
+    // As the `matfusion` tool runs (see `matfusion_core::memory`).
+    println!("allocator_keeps_freed_memory: {}", matfusion_core::memory::keep_freed_memory());
     let library = TextureLibrary::load(&TextureSearch::default());
     let (w, h) = (320usize, 240usize);
     let mut totals: Vec<(String, f64)> = Vec::new();

@@ -245,6 +245,8 @@ fn fusion_run(seed: u64, preset: Preset, frames: usize) {
 }
 
 fn main() {
+    // As the `matfusion` tool runs (see `matfusion_core::memory`).
+    println!("allocator_keeps_freed_memory: {}", matfusion_core::memory::keep_freed_memory());
     if std::env::args().any(|a| a == "--list") {
         return;
     }

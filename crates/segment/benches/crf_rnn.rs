@@ -16,6 +16,8 @@ fn median(mut v: Vec<f64>) -> f64 {
 }
 
 fn main() {
+    // As the `matfusion` tool runs (see `matfusion_core::memory`).
+    println!("allocator_keeps_freed_memory: {}", matfusion_core::memory::keep_freed_memory());
     let classes = 23;
     let repeats = 3;
     println!("threads: {}", rayon::current_num_threads());

@@ -144,6 +144,8 @@ fn accuracy() {
 }
 
 fn main() {
+    // As the `matfusion` tool runs (see `matfusion_core::memory`).
+    println!("allocator_keeps_freed_memory: {}", matfusion_core::memory::keep_freed_memory());
     let parts = env_list("NET_BENCH", "speed,accuracy");
     if parts.iter().any(|p| p == "accuracy") {
         accuracy();

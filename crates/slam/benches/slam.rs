@@ -318,6 +318,8 @@ fn stages() {
 }
 
 fn main() {
+    // As the `matfusion` tool runs (see `matfusion_core::memory`).
+    println!("allocator_keeps_freed_memory: {}", matfusion_core::memory::keep_freed_memory());
     if wanted("stages") {
         stages();
     }
