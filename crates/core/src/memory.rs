@@ -26,3 +26,13 @@ pub fn keep_freed_memory() -> bool {
 pub fn keep_freed_memory() -> bool {
     false
 }
+
+#[cfg(test)]
+mod tests {
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    #[test]
+    fn glibc_accepts_the_allocator_settings() {
+        // mallopt rejects values it cannot use (an mmap threshold above its limit would silently stay adaptive).
+        assert!(super::keep_freed_memory());
+    }
+}
