@@ -105,8 +105,8 @@ pub(crate) fn load_row<const V: usize>(values: &[f32], start: usize) -> Row<V> {
     match values.get(start..start + LANES * V) {
         Some(whole) => {
             let mut row = [f32x8::ZERO; V];
-            for (v, block) in row.iter_mut().zip(whole.chunks_exact(LANES)) {
-                *v = f32x8::new(block.try_into().expect("eight lanes"));
+            for (v, block) in row.iter_mut().zip(whole.as_chunks::<LANES>().0) {
+                *v = f32x8::new(*block);
             }
             row
         }

@@ -37,14 +37,13 @@ impl Lattice {
         workspace.partial.par_iter_mut().enumerate().for_each(|(t, buffer)| {
             buffer.clear();
             buffer.resize(m * V, f32x8::ZERO);
+            let rows = buffer.as_chunks_mut::<V>().0;
             for i in t * chunk..((t + 1) * chunk).min(n) {
                 let x = load_row_masked::<V>(q, i * classes, tail);
                 let s = input_scale.map_or(1.0, |f| f[i]);
                 for r in 0..=d {
                     let e = i * (d + 1) + r;
-                    let p = self.vertex[e] as usize;
-                    let row: &mut Row<V> = (&mut buffer[p * V..p * V + V]).try_into().expect("V vectors per point");
-                    axpy_row(row, self.weight[e] * s, &x);
+                    axpy_row(&mut rows[self.vertex[e] as usize], self.weight[e] * s, &x);
                 }
             }
         });
@@ -92,8 +91,7 @@ impl Lattice {
         let mut acc = [f32x8::ZERO; V];
         let e = i * (d + 1);
         for (&p, &b) in self.vertex[e..e + d + 1].iter().zip(&self.weight[e..e + d + 1]) {
-            let row: &Row<V> = (&workspace.values[p as usize * V..p as usize * V + V]).try_into().expect("V vectors");
-            axpy_row(&mut acc, b * scale, row);
+            axpy_row(&mut acc, b * scale, &workspace.values.as_chunks::<V>().0[p as usize]);
         }
         if let Some(w) = scaling.subtract_self {
             let s_in = scaling.input.map_or(1.0, |f| f[i]);
