@@ -46,16 +46,24 @@ pub fn hamming(a: &Descriptor, b: &Descriptor) -> u32 {
     (0..4).map(|i| (word(a, i) ^ word(b, i)).count_ones()).sum()
 }
 
+/// (index, best distance, second-best distance) before any candidate.
+const NO_BEST: (usize, u32, u32) = (usize::MAX, u32::MAX, u32::MAX);
+
+/// Takes candidate `j` at distance `dist` into `best` (the first of equal distances stays best).
+#[inline]
+fn keep_best_two(best: &mut (usize, u32, u32), j: usize, dist: u32) {
+    if dist < best.1 {
+        *best = (j, dist, best.1);
+    } else if dist < best.2 {
+        best.2 = dist;
+    }
+}
+
 /// Best and second-best distances of `d` against `candidates` (indices into `set`).
 fn best_two(d: &Descriptor, set: &[Descriptor], candidates: impl Iterator<Item = usize>) -> Option<(usize, u32, u32)> {
-    let mut best = (usize::MAX, u32::MAX, u32::MAX);
+    let mut best = NO_BEST;
     for j in candidates {
-        let dist = hamming(d, &set[j]);
-        if dist < best.1 {
-            best = (j, dist, best.1);
-        } else if dist < best.2 {
-            best.2 = dist;
-        }
+        keep_best_two(&mut best, j, hamming(d, &set[j]));
     }
     (best.0 != usize::MAX).then_some(best)
 }
@@ -90,14 +98,10 @@ pub fn match_mutual(query: &Features, train: &Features, config: &MatchConfig) ->
                 .enumerate()
                 .map(|(k, d)| {
                     let i = block * MUTUAL_BLOCK + k;
-                    let mut best = (usize::MAX, u32::MAX, u32::MAX);
+                    let mut best = NO_BEST;
                     for (j, (e, column)) in t.iter().zip(&mut column_best).enumerate() {
                         let dist = hamming(d, e);
-                        if dist < best.1 {
-                            best = (j, dist, best.1);
-                        } else if dist < best.2 {
-                            best.2 = dist;
-                        }
+                        keep_best_two(&mut best, j, dist);
                         if dist < column.0 {
                             *column = (dist, i);
                         }
