@@ -193,23 +193,24 @@ impl Lattice {
             vx.iter_mut().for_each(|p| *p = global[*p as usize]);
         });
         let m = point_keys.len();
-        // Neighbours along axis j: the key moved by +d on j and −1 elsewhere (n1), and the opposite (n2).
+        // Neighbours along axis j: the key moved by +d on j and −1 elsewhere (n1), and the opposite (n2). Only n1
+        // is looked up: q is p's n2 exactly when p is q's n1, so n2 follows by inverting n1 (half the hash lookups,
+        // which were most of this step's time).
         let mut neighbours = vec![[NONE; 2]; v * m];
         neighbours.par_chunks_mut(m).enumerate().for_each(|(j, row)| {
             row.par_iter_mut().with_min_len(4096).zip(point_keys.par_iter()).for_each(|(out, key)| {
-                let c = key.coords(d);
-                let (mut n1, mut n2) = ([0i16; MAX_DIM], [0i16; MAX_DIM]);
-                for k in 0..d {
-                    n1[k] = c[k].wrapping_sub(1);
-                    n2[k] = c[k].wrapping_add(1);
+                let mut c = key.coords(d);
+                for (k, ck) in c.iter_mut().enumerate().take(d) {
+                    *ck = if k == j { ck.wrapping_add(d as i16) } else { ck.wrapping_sub(1) };
                 }
-                if j < d {
-                    n1[j] = c[j].wrapping_add(d as i16);
-                    n2[j] = c[j].wrapping_sub(d as i16);
-                }
-                let find = |c: &[i16]| index.get(&Key::<W>::from_coords(&c[..d])).copied().unwrap_or(NONE);
-                *out = [find(&n1), find(&n2)];
+                out[0] = index.get(&Key::<W>::from_coords(&c[..d])).copied().unwrap_or(NONE);
             });
+            for p in 0..m {
+                let n1 = row[p][0];
+                if n1 != NONE {
+                    row[n1 as usize][1] = p as u32;
+                }
+            }
         });
         Ok(Lattice { d, n, m, vertex, weight, step_axis, neighbours })
     }
@@ -860,6 +861,45 @@ mod tests {
             let differ = fast.iter().zip(&walks).filter(|(a, b)| a.to_bits() != b.to_bits()).count();
             assert_eq!(differ, 0, "d = {d}: {differ} of {} pixels differ", fast.len());
             assert!(fast.iter().all(|w| *w > 0.0 && w.is_finite()), "d = {d}");
+        }
+    }
+
+    #[test]
+    fn blur_neighbours_are_the_points_one_step_along_each_axis() {
+        // Every lattice point's key from its pixels' simplices, then each axis's n1 and n2 looked up directly.
+        for (d, f) in [(5, features(20_000)), (2, crate::kernel::position_features(90, 70, 1.7))] {
+            let lattice = Lattice::new(&f, d).unwrap();
+            let (v, m) = (d + 1, lattice.m);
+            let scales = elevation_scales(d);
+            let mut keys = vec![[0i16; MAX_DIM]; m];
+            for (i, fi) in f.chunks_exact(d).enumerate() {
+                let mut corners = [Key::<2>([0; 2]); MAX_DIM + 1];
+                let (mut w, mut a) = ([0f32; MAX_DIM + 1], [0u8; MAX_DIM + 1]);
+                simplex::<0, 2>(fi, d, &scales, &mut corners[..v], &mut w[..v], &mut a[..v]).unwrap();
+                for (r, key) in corners[..v].iter().enumerate() {
+                    keys[lattice.vertex[i * v + r] as usize] = key.coords(d);
+                }
+            }
+            let number: HashMap<[i16; MAX_DIM], u32> = keys.iter().enumerate().map(|(p, k)| (*k, p as u32)).collect();
+            assert_eq!(number.len(), m, "d = {d}: distinct keys");
+            let (mut found, mut missing) = (0, 0);
+            for j in 0..v {
+                for (p, key) in keys.iter().enumerate() {
+                    let step = |sign: i16| {
+                        let mut c = *key;
+                        for (k, ck) in c.iter_mut().enumerate().take(d) {
+                            *ck += sign * if k == j { d as i16 } else { -1 };
+                        }
+                        number.get(&c).copied().unwrap_or(NONE)
+                    };
+                    let expected = [step(1), step(-1)];
+                    assert_eq!(lattice.neighbours[j * m + p], expected, "d = {d}, axis {j}, point {p}");
+                    found += expected.iter().filter(|&&q| q != NONE).count();
+                    missing += expected.iter().filter(|&&q| q == NONE).count();
+                }
+            }
+            // Both kinds occur: the test sees real neighbours and the lattice's fringe.
+            assert!(found > 0 && missing > 0, "d = {d}: {found} neighbours, {missing} missing");
         }
     }
 

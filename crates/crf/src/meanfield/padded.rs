@@ -9,7 +9,7 @@ use wide::f32x8;
 
 use super::{column_major, DenseCrf, Structure};
 use crate::lattice::PaddedWorkspace;
-use crate::simd::{self, Row};
+use crate::simd::{self, Columns, Row};
 
 /// The unary energies −log p of a step.
 #[derive(Clone, Copy)]
@@ -45,8 +45,10 @@ struct Step<'a, const V: usize> {
     workspaces: &'a [PaddedWorkspace],
     scalar_weights: Option<Vec<f32>>,
     potts: Option<f32>,
-    /// Otherwise the products μ W_k, each column as a padded row.
+    /// Otherwise the products μ W_k, each column as a padded row (for pixels one at a time) ...
     combined: Vec<Vec<Row<V>>>,
+    /// ... and as `[block][column j][row 8 block + r]` scalars, padding rows zero (for eight pixels at once).
+    combined_blocks: Vec<Vec<f32>>,
     tail: f32x8,
 }
 
@@ -70,30 +72,7 @@ impl DenseCrf {
                 term.kernel.prepare_padded::<V>(q, l, tail, workspace);
             }
         }
-        let scalar_weights: Option<Vec<f32>> = self
-            .terms
-            .iter()
-            .map(|t| match t.weight.structure {
-                Structure::Scaled(w) => Some(w as f32),
-                _ => None,
-            })
-            .collect();
-        let potts = match self.compatibility.structure {
-            Structure::Potts(a) => Some(a as f32),
-            _ => None,
-        };
-        let combined = match (&scalar_weights, potts) {
-            (Some(_), Some(_)) => Vec::new(),
-            _ => self
-                .terms
-                .iter()
-                .map(|t| {
-                    let columns: Vec<f32> = column_major(&self.compatibility.times(&t.weight), l);
-                    columns.chunks_exact(l).map(|c| simd::load_row_masked::<V>(c, 0, tail)).collect()
-                })
-                .collect(),
-        };
-        let step = Step { crf: self, q, workspaces, scalar_weights, potts, combined, tail };
+        let step = Step::<V>::new(self, q, workspaces, tail);
         split_blocks(out, l, n).into_par_iter().enumerate().for_each(|(b, block)| step.block(b, n, unary, block));
     }
 }
@@ -118,7 +97,38 @@ fn split_blocks(out: Marginals<'_>, l: usize, n: usize) -> Vec<BlockOut<'_>> {
     }
 }
 
-impl<const V: usize> Step<'_, V> {
+impl<'a, const V: usize> Step<'a, V> {
+    /// The step from `q` with the kernels' splats and blurs of it in `workspaces`: the class matrices in the forms
+    /// the per-pixel updates use.
+    fn new(crf: &'a DenseCrf, q: Option<&'a [f32]>, workspaces: &'a [PaddedWorkspace], tail: f32x8) -> Self {
+        let l = crf.classes;
+        let scalar_weights: Option<Vec<f32>> = crf
+            .terms
+            .iter()
+            .map(|t| match t.weight.structure {
+                Structure::Scaled(w) => Some(w as f32),
+                _ => None,
+            })
+            .collect();
+        let potts = match crf.compatibility.structure {
+            Structure::Potts(a) => Some(a as f32),
+            _ => None,
+        };
+        let products: Vec<Vec<f64>> = match (&scalar_weights, potts) {
+            (Some(_), Some(_)) => Vec::new(),
+            _ => crf.terms.iter().map(|t| crf.compatibility.times(&t.weight)).collect(),
+        };
+        let combined = products
+            .iter()
+            .map(|product| {
+                let columns: Vec<f32> = column_major(product, l);
+                columns.chunks_exact(l).map(|c| simd::load_row_masked::<V>(c, 0, tail)).collect()
+            })
+            .collect();
+        let combined_blocks = products.iter().map(|product| row_blocks::<V>(product, l)).collect();
+        Step { crf, q, workspaces, scalar_weights, potts, combined, combined_blocks, tail }
+    }
+
     /// The pairwise part of pixel i's update, `Z_i + U_i`: `−μ Σ_k W_k M_k` (Potts: `a (P_i − Σ_j P_ij)`).
     #[inline(always)]
     fn pairwise(&self, i: usize) -> Row<V> {
@@ -153,6 +163,39 @@ impl<const V: usize> Step<'_, V> {
         z
     }
 
+    /// [`Step::pairwise`] of pixels i0..i0 + 8 for full matrices, transposed (one pixel per lane). Class c's
+    /// accumulator takes the same multiply-adds in the same order as lane c of the row form, so the values are
+    /// the same; but the row form's 2L² multiply-adds per pixel formed V dependent chains and waited on the
+    /// latency of each, where here eight classes' chains run side by side.
+    #[inline(always)]
+    fn pairwise_columns(&self, i0: usize) -> Columns<V> {
+        let mut z: Columns<V> = [[f32x8::ZERO; 8]; V];
+        let Some(q) = self.q else { return z };
+        let l = self.crf.classes;
+        let terms = self.crf.terms.iter().zip(self.workspaces).zip(&self.combined_blocks);
+        for ((term, workspace), product) in terms {
+            let messages: [Row<V>; 8] = std::array::from_fn(|r| {
+                let i = i0 + r;
+                term.kernel.message_padded::<V>(workspace, i, || simd::load_row_masked::<V>(q, i * l, self.tail))
+            });
+            let messages = simd::transpose_rows(&messages);
+            let messages = &messages.as_flattened()[..l];
+            for (block, (z_block, rows)) in z.iter_mut().zip(product.chunks_exact(8 * l)).enumerate() {
+                if 8 * block >= l {
+                    break;
+                }
+                let mut acc = *z_block;
+                for (&m_j, column) in messages.iter().zip(rows.as_chunks::<8>().0) {
+                    for (a, &c) in acc.iter_mut().zip(column) {
+                        *a = f32x8::splat(c).mul_neg_add(m_j, *a);
+                    }
+                }
+                *z_block = acc;
+            }
+        }
+        z
+    }
+
     /// The pixels of block b: eight at a time transposed (one pixel per lane), the rest row by row.
     fn block(&self, b: usize, n: usize, unary: Energies<'_>, mut out: BlockOut<'_>) {
         let l = self.crf.classes;
@@ -161,15 +204,26 @@ impl<const V: usize> Step<'_, V> {
         let mut k = 0;
         while k + 8 <= count {
             let i0 = first + k;
-            let mut rows: [Row<V>; 8] = std::array::from_fn(|r| self.pairwise(i0 + r));
-            if let Energies::Interleaved(u) = unary {
-                for (r, row) in rows.iter_mut().enumerate() {
-                    for (z, &uv) in row.iter_mut().zip(&simd::load_row::<V>(u, (i0 + r) * l)) {
+            let mut columns = if self.combined_blocks.is_empty() {
+                let mut rows: [Row<V>; 8] = std::array::from_fn(|r| self.pairwise(i0 + r));
+                if let Energies::Interleaved(u) = unary {
+                    for (r, row) in rows.iter_mut().enumerate() {
+                        for (z, &uv) in row.iter_mut().zip(&simd::load_row::<V>(u, (i0 + r) * l)) {
+                            *z -= uv;
+                        }
+                    }
+                }
+                simd::transpose_rows(&rows)
+            } else {
+                let mut columns = self.pairwise_columns(i0);
+                if let Energies::Interleaved(u) = unary {
+                    let rows: [Row<V>; 8] = std::array::from_fn(|r| simd::load_row::<V>(u, (i0 + r) * l));
+                    for (z, &uv) in columns.iter_mut().flatten().zip(simd::transpose_rows(&rows).iter().flatten()) {
                         *z -= uv;
                     }
                 }
-            }
-            let mut columns = simd::transpose_rows(&rows);
+                columns
+            };
             if let Energies::Planar(u) = unary {
                 for (c, z) in columns.iter_mut().flatten().enumerate().take(l) {
                     *z -= simd::load_row::<1>(u, c * n + i0)[0];
@@ -224,6 +278,18 @@ impl<const V: usize> Step<'_, V> {
     }
 }
 
+/// An L×L matrix (row-major f64) as f32 in blocks of eight rows, each block column by column: `[block][j][r]`
+/// holds entry (8 block + r, j); rows past L are zero.
+fn row_blocks<const V: usize>(matrix: &[f64], l: usize) -> Vec<f32> {
+    let mut blocks = vec![0f32; 8 * V * l];
+    for (c, row) in matrix.chunks_exact(l).enumerate() {
+        for (j, &v) in row.iter().enumerate() {
+            blocks[((c / 8) * l + j) * 8 + c % 8] = v as f32;
+        }
+    }
+    blocks
+}
+
 /// A row's lanes in order (up to 32 values).
 #[inline(always)]
 fn flatten<const V: usize>(row: &Row<V>) -> [f32; 32] {
@@ -232,4 +298,51 @@ fn flatten<const V: usize>(row: &Row<V>) -> [f32; 32] {
         values[8 * k..8 * k + 8].copy_from_slice(&v.to_array());
     }
     values
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::{ClassMatrix, DenseCrfConfig, Normalization, PairwiseTerm};
+
+    #[test]
+    fn eight_pixels_at_once_give_the_row_forms_values_bit_for_bit() {
+        // Full (learned) matrices, 23 classes (three vectors) and 11 (two, more padding): the transposed products
+        // take the same multiply-adds in the same order as the per-pixel ones.
+        let (w, h) = (40usize, 24usize);
+        let rgb: Vec<u8> = crate::testing::uniform_f32(5, w * h * 3).iter().map(|v| (v * 255.0) as u8).collect();
+        for l in [23usize, 11] {
+            let config =
+                DenseCrfConfig { exclude_self: true, normalization: Normalization::DivideByOnes, ..Default::default() };
+            let matrix = |seed: u64| {
+                ClassMatrix::new(
+                    l,
+                    crate::testing::uniform_f32(seed, l * l).iter().map(|&v| 2.0 * v as f64 - 1.0).collect(),
+                )
+                .unwrap()
+            };
+            let [smooth, appearance] = config.kernels(&rgb, w, h, None).unwrap();
+            let terms = vec![
+                PairwiseTerm { kernel: smooth, weight: matrix(1) },
+                PairwiseTerm { kernel: appearance, weight: matrix(2) },
+            ];
+            let crf = DenseCrf::new(l, terms, matrix(3)).unwrap();
+            let q = crate::testing::uniform_f32(4, w * h * l);
+            let mut workspaces = vec![PaddedWorkspace::default(), PaddedWorkspace::default()];
+            let tail = simd::tail_mask::<3>(l);
+            for (term, workspace) in crf.terms.iter().zip(workspaces.iter_mut()) {
+                term.kernel.prepare_padded::<3>(&q, l, tail, workspace);
+            }
+            let step = Step::<3>::new(&crf, Some(&q), &workspaces, tail);
+            assert!(!step.combined_blocks.is_empty(), "L = {l}: full matrices take the transposed path");
+            for i0 in [0, 8, 256, w * h - 8] {
+                let columns = step.pairwise_columns(i0);
+                let rows = simd::transpose_rows(&std::array::from_fn(|r| step.pairwise(i0 + r)));
+                for (c, (a, b)) in columns.iter().flatten().zip(rows.iter().flatten()).enumerate().take(l) {
+                    let (a, b) = (a.to_array().map(f32::to_bits), b.to_array().map(f32::to_bits));
+                    assert_eq!(a, b, "L = {l}, pixels {i0}.., class {c}");
+                }
+            }
+        }
+    }
 }

@@ -8,6 +8,7 @@ use burn::tensor::{Device, Tensor};
 use serde::{Deserialize, Serialize};
 
 use super::cpu_conv::conv_linear;
+use super::cpu_upsample::upsample;
 use super::layers::{bilinear_upsample, crop, zero_score};
 
 /// Output stride of the finest skip: FCN-32s, FCN-16s or FCN-8s.
@@ -115,6 +116,6 @@ impl FcnHead {
             (Geometry::Reference, SkipLevel::Fcn16s) => 27,
             (Geometry::Reference, SkipLevel::Fcn8s) => 31,
         };
-        crop(self.upscore_final.forward(scores), offset, offset, size[0], size[1])
+        crop(upsample(&self.upscore_final, scores), offset, offset, size[0], size[1])
     }
 }
