@@ -118,16 +118,34 @@ impl ConvBackend for Flex {
             }
             _ => return burn_convolution(x, weight, bias, geometry),
         };
-        let slices = (x.as_slice::<f32>(), weight.as_slice::<f32>(), bias.as_slice::<f32>());
-        match (slices, problem.output_shape()) {
-            ((Some(xs), Some(ws), Some(bs)), Some(shape)) if problem.fits(xs, ws, bs) => {
-                let out = problem.run(xs, ws, bs);
-                FlexTensor::new(Bytes::from_elems(out), Layout::contiguous(shape.into()), DType::F32)
-            }
-            // Not reached through `conv_relu`/`conv_linear`, which check the shapes and types first.
-            _ => burn_convolution(x, weight, bias, geometry),
-        }
+        // Not `None` through `conv_relu`/`conv_linear`, which check the shapes and types first.
+        run_on_host(&problem, &x, &weight, &bias).unwrap_or_else(|| burn_convolution(x, weight, bias, geometry))
     }
+}
+
+/// An operation on the f32 values of an input, its weights and its bias, computed on the host.
+pub(super) trait HostOperation {
+    /// The output's shape, `None` when the sizes give no output.
+    fn output_shape(&self) -> Option<Vec<usize>>;
+    /// Whether the three tensors have the sizes the operation was described with.
+    fn fits(&self, x: &[f32], weight: &[f32], bias: &[f32]) -> bool;
+    /// The output values (contiguous, in `output_shape`), after `fits`.
+    fn run(&self, x: &[f32], weight: &[f32], bias: &[f32]) -> Vec<f32>;
+}
+
+/// `operation` on contiguous f32 tensors, `None` (for burn's own operation) when they are not that or do not fit.
+pub(super) fn run_on_host(
+    operation: &impl HostOperation,
+    x: &FlexTensor,
+    weight: &FlexTensor,
+    bias: &FlexTensor,
+) -> Option<FlexTensor> {
+    let (xs, ws, bs) = (x.as_slice::<f32>()?, weight.as_slice::<f32>()?, bias.as_slice::<f32>()?);
+    let shape = operation.output_shape()?;
+    operation.fits(xs, ws, bs).then(|| {
+        let out = operation.run(xs, ws, bs);
+        FlexTensor::new(Bytes::from_elems(out), Layout::contiguous(shape.into()), DType::F32)
+    })
 }
 
 /// burn's own convolution (and ReLU) for what the fast path does not take.
@@ -171,53 +189,14 @@ impl Conv {
         ])
     }
 
-    fn output_shape(&self) -> Option<Vec<usize>> {
-        let [oh, ow] = self.output_hw()?;
-        Some(vec![self.batch, self.out_channels, oh, ow])
-    }
-
     /// Length of one im2col column: input channels × kernel taps.
     fn depth(&self) -> usize {
         self.in_channels * self.kernel[0] * self.kernel[1]
     }
 
-    fn fits(&self, x: &[f32], weight: &[f32], bias: &[f32]) -> bool {
-        x.len() == self.batch * self.in_channels * self.height * self.width
-            && weight.len() == self.out_channels * self.depth()
-            && bias.len() == self.out_channels
-            && self.kernel[0] > 0
-            && self.kernel[1] > 0
-    }
-
     /// A 1×1 kernel without padding: the input planes are the im2col matrix.
     fn reads_input_directly(&self) -> bool {
         self.kernel == [1, 1] && self.geometry.padding == [0; 4]
-    }
-
-    /// The output [B, Cout, OH, OW]; `fits` and `output_hw` were checked by the caller.
-    fn run(&self, x: &[f32], weight: &[f32], bias: &[f32]) -> Vec<f32> {
-        let [oh, ow] = self.output_hw().unwrap_or([0, 0]);
-        let pixels = oh * ow;
-        let depth = self.depth();
-        let mut out = vec![0f32; self.batch * self.out_channels * pixels];
-        if pixels == 0 {
-            return out;
-        }
-        let rows_per_tile = ((TILE_VALUES / depth).min(TILE_PIXELS) / ow).clamp(1, oh);
-        let tiles = oh.div_ceil(rows_per_tile);
-        // Few tiles (the small deep layers, fc6): split the output channels too, so that every thread has work.
-        let workers = 2 * rayon::current_num_threads();
-        let bands = workers.div_ceil(tiles).min(self.out_channels.div_ceil(16)).max(1);
-        let band_rows = self.out_channels.div_ceil(bands).next_multiple_of(16).min(self.out_channels);
-        let lhs = MatRef::from_row_major_slice(weight, self.out_channels, depth);
-        let image_len = self.in_channels * self.height * self.width;
-        for (image, out_image) in x.chunks_exact(image_len).zip(out.chunks_exact_mut(self.out_channels * pixels)) {
-            let dst = MatMut::from_row_major_slice_mut(out_image, self.out_channels, pixels);
-            work_items(dst, rows_per_tile * ow, band_rows).into_par_iter().for_each_init(Vec::new, |col, item| {
-                self.tile(image, lhs, bias, item, col);
-            });
-        }
-        out
     }
 
     /// One work item: bias, product, ReLU for output channels `item.channel0..` at output rows of `item.pixel0..`.
@@ -279,6 +258,47 @@ impl Conv {
                 out[hi..].fill(0.0);
             }
         }
+    }
+}
+
+impl HostOperation for Conv {
+    fn output_shape(&self) -> Option<Vec<usize>> {
+        let [oh, ow] = self.output_hw()?;
+        Some(vec![self.batch, self.out_channels, oh, ow])
+    }
+
+    fn fits(&self, x: &[f32], weight: &[f32], bias: &[f32]) -> bool {
+        x.len() == self.batch * self.in_channels * self.height * self.width
+            && weight.len() == self.out_channels * self.depth()
+            && bias.len() == self.out_channels
+            && self.kernel[0] > 0
+            && self.kernel[1] > 0
+    }
+
+    /// The output [B, Cout, OH, OW]; `fits` and `output_hw` were checked by the caller.
+    fn run(&self, x: &[f32], weight: &[f32], bias: &[f32]) -> Vec<f32> {
+        let [oh, ow] = self.output_hw().unwrap_or([0, 0]);
+        let pixels = oh * ow;
+        let depth = self.depth();
+        let mut out = vec![0f32; self.batch * self.out_channels * pixels];
+        if pixels == 0 {
+            return out;
+        }
+        let rows_per_tile = ((TILE_VALUES / depth).min(TILE_PIXELS) / ow).clamp(1, oh);
+        let tiles = oh.div_ceil(rows_per_tile);
+        // Few tiles (the small deep layers, fc6): split the output channels too, so that every thread has work.
+        let workers = 2 * rayon::current_num_threads();
+        let bands = workers.div_ceil(tiles).min(self.out_channels.div_ceil(16)).max(1);
+        let band_rows = self.out_channels.div_ceil(bands).next_multiple_of(16).min(self.out_channels);
+        let lhs = MatRef::from_row_major_slice(weight, self.out_channels, depth);
+        let image_len = self.in_channels * self.height * self.width;
+        for (image, out_image) in x.chunks_exact(image_len).zip(out.chunks_exact_mut(self.out_channels * pixels)) {
+            let dst = MatMut::from_row_major_slice_mut(out_image, self.out_channels, pixels);
+            work_items(dst, rows_per_tile * ow, band_rows).into_par_iter().for_each_init(Vec::new, |col, item| {
+                self.tile(image, lhs, bias, item, col);
+            });
+        }
+        out
     }
 }
 

@@ -9,15 +9,16 @@
 //! the input rows and channels that reach them. Other shapes (FCN-16s's and FCN-32s's 16× and 32×, the 2× steps),
 //! autodiff and other backends go through burn's `ConvTranspose2d`.
 
-use burn::backend::flex::{FlexTensor, Layout};
+use burn::backend::flex::FlexTensor;
 use burn::backend::ops::{ConvTransposeOptions, ModuleOps};
 use burn::backend::tensor::FloatTensor;
 use burn::backend::{backend_extension, Backend, Dispatch, Flex};
 use burn::nn::conv::ConvTranspose2d;
-use burn::tensor::{Bytes, DType, Tensor};
+use burn::tensor::{DType, Tensor};
 use rayon::prelude::*;
 use wide::f32x8;
 
+use super::cpu_conv::{run_on_host, HostOperation};
 use super::layers::is_cpu_inference;
 
 /// `up.forward(x)`, through [`UpsampleBackend`] for FCN-8s's final upsampling (column stride 8, kernel width 16;
@@ -102,15 +103,8 @@ impl UpsampleBackend for Flex {
             }
             _ => return burn_transposed(x, weight, bias, geometry),
         };
-        let slices = (x.as_slice::<f32>(), weight.as_slice::<f32>(), bias.as_slice::<f32>());
-        match (slices, problem.output_shape()) {
-            ((Some(xs), Some(ws), Some(bs)), Some(shape)) if problem.fits(xs, ws, bs) => {
-                let out = problem.run(xs, ws, bs);
-                FlexTensor::new(Bytes::from_elems(out), Layout::contiguous(shape.into()), DType::F32)
-            }
-            // Not reached through `upsample`, which checks the shapes and types first.
-            _ => burn_transposed(x, weight, bias, geometry),
-        }
+        // Not `None` through `upsample`, which checks the shapes and types first.
+        run_on_host(&problem, &x, &weight, &bias).unwrap_or_else(|| burn_transposed(x, weight, bias, geometry))
     }
 }
 
@@ -130,7 +124,7 @@ struct Upsample {
     geometry: UpsampleGeometry,
 }
 
-impl Upsample {
+impl HostOperation for Upsample {
     fn output_shape(&self) -> Option<Vec<usize>> {
         let [oh, ow] = self.geometry.output_hw(self.height, self.width, self.kernel)?;
         Some(vec![self.batch, self.out_channels, oh, ow])
