@@ -193,16 +193,8 @@ pub fn planar_to_interleaved<T: Copy + Default + Send + Sync>(planar: &[T], clas
 /// Pixel-major `[pixel][class]` to planar `[class][pixel]`, in cache-sized pixel blocks, in parallel.
 pub fn interleaved_to_planar<T: Copy + Default + Send + Sync>(interleaved: &[T], classes: usize) -> Vec<T> {
     let l = classes.max(1);
-    let n = interleaved.len() / l;
     let mut out = vec![T::default(); interleaved.len()];
-    // Split every plane into the same pixel blocks, then hand each thread one block of every plane.
-    let mut blocks: Vec<Vec<&mut [T]>> = (0..n.div_ceil(TRANSPOSE_BLOCK)).map(|_| Vec::with_capacity(l)).collect();
-    for plane in out.chunks_mut(n.max(1)) {
-        for (b, piece) in plane.chunks_mut(TRANSPOSE_BLOCK).enumerate() {
-            blocks[b].push(piece);
-        }
-    }
-    blocks.into_par_iter().enumerate().for_each(|(b, mut planes)| {
+    plane_blocks(&mut out, l).into_par_iter().enumerate().for_each(|(b, mut planes)| {
         let first = b * TRANSPOSE_BLOCK;
         for (c, piece) in planes.iter_mut().enumerate() {
             for (k, v) in piece.iter_mut().enumerate() {
@@ -211,6 +203,30 @@ pub fn interleaved_to_planar<T: Copy + Default + Send + Sync>(interleaved: &[T],
         }
     });
     out
+}
+
+/// Every plane of planar values (L × n) split into the same pixel blocks: block b's pieces of all planes, so that
+/// each thread can take one block of every plane.
+fn plane_blocks<T>(values: &mut [T], classes: usize) -> Vec<Vec<&mut [T]>> {
+    let n = values.len() / classes.max(1);
+    let mut blocks: Vec<Vec<&mut [T]>> =
+        (0..n.div_ceil(TRANSPOSE_BLOCK)).map(|_| Vec::with_capacity(classes)).collect();
+    for plane in values.chunks_mut(n.max(1)) {
+        for (b, piece) in plane.chunks_mut(TRANSPOSE_BLOCK).enumerate() {
+            blocks[b].push(piece);
+        }
+    }
+    blocks
+}
+
+/// Softmax over the classes of planar scores `[class][pixel]` (L × n), in place: eight pixels per vector, the
+/// classes' planes read side by side, in parallel over pixel blocks. (A framework's softmax over the channel
+/// axis of an NCHW tensor reduces along a strided axis; burn's CPU one took 60–80 ms for 23 × 320 × 240.)
+pub fn softmax_planar(values: &mut [f32], classes: usize) {
+    if classes == 0 {
+        return;
+    }
+    plane_blocks(values, classes).into_par_iter().for_each(|mut planes| simd::softmax_planes(&mut planes));
 }
 
 /// Mean-field inference on planar energies `unary` (L × n, −log p): returns Q planar (L × n) and the argmax labels.

@@ -214,6 +214,30 @@ pub(crate) fn softmax_columns<const V: usize>(columns: &mut Columns<V>, classes:
     }
 }
 
+/// Softmax across `planes` (one slice per class, all of one length) at every position, in place: eight
+/// positions per vector, the tail with the missing lanes left out of the maximum and written back only where
+/// they exist.
+pub(crate) fn softmax_planes(planes: &mut [&mut [f32]]) {
+    let len = planes.first().map_or(0, |p| p.len());
+    for start in (0..len).step_by(LANES) {
+        let mut max = f32x8::splat(f32::NEG_INFINITY);
+        for plane in planes.iter() {
+            max = max.fast_max(load(plane, start, f32::NEG_INFINITY));
+        }
+        let mut sum = f32x8::ZERO;
+        for plane in planes.iter_mut() {
+            let e = exp_nonpositive(load(plane, start, f32::NEG_INFINITY) - max);
+            sum += e;
+            store(plane, start, e);
+        }
+        let inv = f32x8::ONE / sum;
+        for plane in planes.iter_mut() {
+            let v = load(plane, start, 0.0) * inv;
+            store(plane, start, v);
+        }
+    }
+}
+
 /// The first class of maximal value in each lane over the first `classes` columns.
 #[inline(always)]
 pub(crate) fn argmax_columns<const V: usize>(columns: &Columns<V>, classes: usize) -> [i32; LANES] {

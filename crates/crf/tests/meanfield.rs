@@ -284,3 +284,26 @@ fn a_pixel_alone_in_feature_space_gets_no_messages_without_self_messages() {
         assert!(others.into_iter().all(|v| v.is_finite() && v > 0.0 && v < 2.0), "{normalization:?}");
     }
 }
+
+#[test]
+fn planar_softmax_equals_the_definition() {
+    // Class counts around the vector width, pixel counts with a tail and several parallel blocks, scores far apart.
+    for (l, n) in [(1usize, 7usize), (3, 8), (23, 1203), (9, 515)] {
+        let scores: Vec<f32> = noise(41, l * n).iter().map(|v| (40.0 * v - 20.0) as f32).collect();
+        let mut ours = scores.clone();
+        matfusion_crf::softmax_planar(&mut ours, l);
+        for i in 0..n {
+            let column: Vec<f64> = (0..l).map(|c| scores[c * n + i] as f64).collect();
+            let max = column.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
+            let total: f64 = column.iter().map(|v| (v - max).exp()).sum();
+            for c in 0..l {
+                let expected = (column[c] - max).exp() / total;
+                let got = ours[c * n + i] as f64;
+                assert!(
+                    (got - expected).abs() < 1e-6 * (1.0 + expected),
+                    "L = {l}, pixel {i}, class {c}: {got} vs {expected}"
+                );
+            }
+        }
+    }
+}

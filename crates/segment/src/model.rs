@@ -8,7 +8,6 @@ use std::path::{Path, PathBuf};
 
 use burn::module::Module;
 use burn::store::{ModuleSnapshot, SafetensorsStore};
-use burn::tensor::activation::softmax;
 use burn::tensor::module::interpolate;
 use burn::tensor::ops::{InterpolateMode, InterpolateOptions};
 use burn::tensor::{Device, Tensor, TensorData};
@@ -17,6 +16,7 @@ use matfusion_core::{ClassProbabilities, Image};
 use serde::{Deserialize, Serialize};
 
 use crate::nets::head::SkipLevel;
+use crate::nets::layers::channel_softmax;
 use crate::nets::{Architecture, InputNormalisation, Network};
 use crate::{CrfRnn, CrfRnnConfig, SegmentError};
 
@@ -112,6 +112,22 @@ impl SegmentationNet {
         match &self.crf {
             Some(crf) => Ok(crf.forward(logits, image)?.clamp_min(1e-8).log()),
             None => Ok(burn::tensor::activation::log_softmax(logits, 1)),
+        }
+    }
+
+    /// Class probabilities [B, L, H, W] of images [B, 3, H, W] (values 0–255): the CRF-RNN's marginals, or the
+    /// softmax of the network's scores. For inference: the marginals are returned as they are, not through the
+    /// logarithm of [`SegmentationNet::log_probabilities`] and a softmax back (at 320×240 that round trip took
+    /// 70–90 ms on the CPU, about as long as the light network).
+    pub fn probabilities(
+        &self,
+        image: Tensor<4>,
+        normalisation: InputNormalisation,
+    ) -> Result<Tensor<4>, SegmentError> {
+        let logits = self.network.forward(normalisation.apply(image.clone()));
+        match &self.crf {
+            Some(crf) => crf.forward(logits, image),
+            None => Ok(channel_softmax(logits)),
         }
     }
 }
@@ -250,12 +266,16 @@ impl SegmentationModel {
             None => std::borrow::Cow::Borrowed(&self.net),
             Some(t) => std::borrow::Cow::Owned(self.net.with_crf_iterations(t)),
         };
-        let log_p = net.log_probabilities(image, self.card.normalisation)?;
         let (ow, oh) = match resolution {
             Resolution::Image => (w, h),
             Resolution::Network => (nw, nh),
         };
-        let probs = softmax(if [nw, nh] == [ow, oh] { log_p } else { resize(log_p, oh, ow) }, 1);
+        let probs = if [nw, nh] == [ow, oh] {
+            net.probabilities(image, self.card.normalisation)?
+        } else {
+            // Log-probabilities are interpolated, then normalised again.
+            channel_softmax(resize(net.log_probabilities(image, self.card.normalisation)?, oh, ow))
+        };
         let classes = self.card.classes.len();
         let data: Vec<f32> = probs
             .into_data()

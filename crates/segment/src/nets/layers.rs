@@ -1,13 +1,14 @@
 //! Layer helpers shared by the networks: convolution constructors, bilinear initialisation of learnable
 //! upsampling (FCN's "deconvolution" layers), cropping, ReLU6.
 
+use burn::backend::flex::{FlexTensor, Layout};
 use burn::backend::ops::FloatTensorOps;
 use burn::backend::tensor::FloatTensor;
 use burn::backend::{backend_extension, Backend, Dispatch, DispatchDevice, Flex};
 use burn::module::Param;
 use burn::nn::conv::{Conv2d, Conv2dConfig, ConvTranspose2d, ConvTranspose2dConfig};
 use burn::nn::{Initializer, PaddingConfig2d};
-use burn::tensor::{DType, Device, Tensor, TensorData};
+use burn::tensor::{Bytes, DType, Device, Tensor, TensorData};
 use rayon::prelude::*;
 
 /// A k×k convolution with bias, stride 1, padding `pad` on every side.
@@ -111,6 +112,49 @@ impl Relu6Backend for Flex {
     }
 }
 
+/// Softmax over the channels of [B, C, H, W] scores (class probabilities from logits). On the CPU backend without
+/// autodiff it is [`ChannelSoftmaxBackend::channel_softmax`]; elsewhere burn's `softmax(x, 1)`.
+pub fn channel_softmax(x: Tensor<4>) -> Tensor<4> {
+    if !is_cpu_inference(&x.device()) || x.dtype() != DType::F32 {
+        return burn::tensor::activation::softmax(x, 1);
+    }
+    Tensor::from_dispatch(<Dispatch as ChannelSoftmaxBackend>::channel_softmax(x.into_dispatch()))
+}
+
+/// The channel softmax as a backend operation: each item's channel planes side by side, eight pixels per vector
+/// (`matfusion_crf::softmax_planar`). burn's CPU softmax over the channel axis took 60–80 ms for 23 classes at
+/// 320×240, more than the light network itself.
+#[backend_extension(Flex)]
+pub trait ChannelSoftmaxBackend: Backend {
+    /// `x` [B, C, H, W] f32 → softmax over C at every pixel.
+    fn channel_softmax(x: FloatTensor<Self>) -> FloatTensor<Self>;
+}
+
+impl ChannelSoftmaxBackend for Flex {
+    fn channel_softmax(x: FloatTensor<Self>) -> FloatTensor<Self> {
+        let mut x = if x.is_unique() && x.is_contiguous() && x.layout().start_offset() == 0 {
+            x
+        } else {
+            // Shared or strided: a contiguous copy of its own.
+            let shape = x.layout().shape().clone();
+            let values = x.to_contiguous().as_slice::<f32>().map(<[f32]>::to_vec).unwrap_or_default();
+            FlexTensor::new(Bytes::from_elems(values), Layout::contiguous(shape), DType::F32)
+        };
+        let dims: &[usize] = x.layout().shape();
+        let (items, classes) = match dims {
+            &[b, c, _, _] => (b, c),
+            _ => (1, 1),
+        };
+        let n = x.layout().num_elements();
+        if items * classes > 0 && n > 0 {
+            for item in x.storage_mut::<f32>()[..n].chunks_mut(n / items) {
+                matfusion_crf::softmax_planar(item, classes);
+            }
+        }
+        x
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -121,6 +165,20 @@ mod tests {
 
     fn same(a: &[f32], b: &[f32]) -> bool {
         a.len() == b.len() && a.iter().zip(b).all(|(x, y)| x == y || (x.is_nan() && y.is_nan()))
+    }
+
+    #[test]
+    fn channel_softmax_equals_burns_softmax_for_fresh_shared_and_strided_tensors() {
+        let device = Device::flex();
+        let x = Tensor::<4>::random([2, 23, 5, 9], burn::tensor::Distribution::Uniform(-20.0, 20.0), &device);
+        let close = |a: &[f32], b: &[f32]| a.len() == b.len() && a.iter().zip(b).all(|(x, y)| (x - y).abs() < 1e-6);
+        let expected = values(burn::tensor::activation::softmax(x.clone(), 1));
+        assert!(close(&values(channel_softmax(x.clone() * 1.0)), &expected), "fresh");
+        let before = values(x.clone());
+        assert!(close(&values(channel_softmax(x.clone())), &expected), "shared");
+        assert_eq!(values(x.clone()), before, "the shared input is left as it was");
+        let transposed = values(burn::tensor::activation::softmax(x.clone().swap_dims(2, 3), 1));
+        assert!(close(&values(channel_softmax(x.swap_dims(2, 3))), &transposed), "strided");
     }
 
     #[test]
