@@ -165,8 +165,9 @@ impl<'a, const V: usize> Step<'a, V> {
 
     /// [`Step::pairwise`] of pixels i0..i0 + 8 for full matrices, transposed (one pixel per lane). Class c's
     /// accumulator takes the same multiply-adds in the same order as lane c of the row form, so the values are
-    /// the same; but the row form's 2L² multiply-adds per pixel formed V dependent chains and waited on the
-    /// latency of each, where here eight classes' chains run side by side.
+    /// the same; but the row form's 2L² multiply-adds per pixel formed V dependent chains, where here eight
+    /// classes' chains run side by side (one thread, 23 classes, a random-colour 320×240 image: 30–38 ms per step
+    /// instead of 37–44).
     #[inline(always)]
     fn pairwise_columns(&self, i0: usize) -> Columns<V> {
         let mut z: Columns<V> = [[f32x8::ZERO; 8]; V];
