@@ -306,44 +306,45 @@ mod tests {
     use super::*;
     use crate::{ClassMatrix, DenseCrfConfig, Normalization, PairwiseTerm};
 
-    #[test]
-    fn eight_pixels_at_once_give_the_row_forms_values_bit_for_bit() {
-        // Full (learned) matrices, 23 classes (three vectors) and 11 (two, more padding): the transposed products
-        // take the same multiply-adds in the same order as the per-pixel ones.
+    /// The transposed products against the row form for `l` classes in `V` vectors.
+    fn transposed_products_equal_the_row_form<const V: usize>(l: usize) {
         let (w, h) = (40usize, 24usize);
         let rgb: Vec<u8> = crate::testing::uniform_f32(5, w * h * 3).iter().map(|v| (v * 255.0) as u8).collect();
-        for l in [23usize, 11] {
-            let config =
-                DenseCrfConfig { exclude_self: true, normalization: Normalization::DivideByOnes, ..Default::default() };
-            let matrix = |seed: u64| {
-                ClassMatrix::new(
-                    l,
-                    crate::testing::uniform_f32(seed, l * l).iter().map(|&v| 2.0 * v as f64 - 1.0).collect(),
-                )
-                .unwrap()
-            };
-            let [smooth, appearance] = config.kernels(&rgb, w, h, None).unwrap();
-            let terms = vec![
-                PairwiseTerm { kernel: smooth, weight: matrix(1) },
-                PairwiseTerm { kernel: appearance, weight: matrix(2) },
-            ];
-            let crf = DenseCrf::new(l, terms, matrix(3)).unwrap();
-            let q = crate::testing::uniform_f32(4, w * h * l);
-            let mut workspaces = vec![PaddedWorkspace::default(), PaddedWorkspace::default()];
-            let tail = simd::tail_mask::<3>(l);
-            for (term, workspace) in crf.terms.iter().zip(workspaces.iter_mut()) {
-                term.kernel.prepare_padded::<3>(&q, l, tail, workspace);
-            }
-            let step = Step::<3>::new(&crf, Some(&q), &workspaces, tail);
-            assert!(!step.combined_blocks.is_empty(), "L = {l}: full matrices take the transposed path");
-            for i0 in [0, 8, 256, w * h - 8] {
-                let columns = step.pairwise_columns(i0);
-                let rows = simd::transpose_rows(&std::array::from_fn(|r| step.pairwise(i0 + r)));
-                for (c, (a, b)) in columns.iter().flatten().zip(rows.iter().flatten()).enumerate().take(l) {
-                    let (a, b) = (a.to_array().map(f32::to_bits), b.to_array().map(f32::to_bits));
-                    assert_eq!(a, b, "L = {l}, pixels {i0}.., class {c}");
-                }
+        let config =
+            DenseCrfConfig { exclude_self: true, normalization: Normalization::DivideByOnes, ..Default::default() };
+        let matrix = |seed: u64| {
+            let values = crate::testing::uniform_f32(seed, l * l).iter().map(|&v| 2.0 * v as f64 - 1.0).collect();
+            ClassMatrix::new(l, values).unwrap()
+        };
+        let [smooth, appearance] = config.kernels(&rgb, w, h, None).unwrap();
+        let terms = vec![
+            PairwiseTerm { kernel: smooth, weight: matrix(1) },
+            PairwiseTerm { kernel: appearance, weight: matrix(2) },
+        ];
+        let crf = DenseCrf::new(l, terms, matrix(3)).unwrap();
+        let q = crate::testing::uniform_f32(4, w * h * l);
+        let mut workspaces = vec![PaddedWorkspace::default(), PaddedWorkspace::default()];
+        let tail = simd::tail_mask::<V>(l);
+        for (term, workspace) in crf.terms.iter().zip(workspaces.iter_mut()) {
+            term.kernel.prepare_padded::<V>(&q, l, tail, workspace);
+        }
+        let step = Step::<V>::new(&crf, Some(&q), &workspaces, tail);
+        assert!(!step.combined_blocks.is_empty(), "L = {l}: full matrices take the transposed path");
+        for i0 in [0, 8, 256, w * h - 8] {
+            let columns = step.pairwise_columns(i0);
+            let rows = simd::transpose_rows(&std::array::from_fn(|r| step.pairwise(i0 + r)));
+            for (c, (a, b)) in columns.iter().flatten().zip(rows.iter().flatten()).enumerate().take(l) {
+                let (a, b) = (a.to_array().map(f32::to_bits), b.to_array().map(f32::to_bits));
+                assert_eq!(a, b, "L = {l}, pixels {i0}.., class {c}");
             }
         }
+    }
+
+    #[test]
+    fn eight_pixels_at_once_give_the_row_forms_values_bit_for_bit() {
+        // Full (learned) matrices: 23 classes in three vectors, 11 in two (more padding): the transposed products
+        // take the same multiply-adds in the same order as the per-pixel ones.
+        transposed_products_equal_the_row_form::<3>(23);
+        transposed_products_equal_the_row_form::<2>(11);
     }
 }
