@@ -101,18 +101,27 @@ impl SegmentationNet {
         SegmentationNet { network: self.network.clone(), crf }
     }
 
+    /// The CRF-RNN's marginals when the net has the layer, else the network's raw scores, for RGB `image`
+    /// [B, 3, H, W] (0–255); the CRF runs at the input's resolution.
+    fn forward(&self, image: Tensor<4>, normalisation: InputNormalisation) -> Result<NetOutput, SegmentError> {
+        let logits = self.network.forward(normalisation.apply(image.clone()));
+        match &self.crf {
+            Some(crf) => Ok(NetOutput::Marginals(crf.forward(logits, image)?)),
+            None => Ok(NetOutput::Scores(logits)),
+        }
+    }
+
     /// Log class probabilities [B, L, H, W] for RGB `image` [B, 3, H, W] (0–255): log-softmax of the FCN scores,
-    /// or log of the CRF-RNN marginals when the net has the layer (the CRF runs at the input's resolution).
+    /// or log of the CRF-RNN marginals when the net has the layer.
     pub fn log_probabilities(
         &self,
         image: Tensor<4>,
         normalisation: InputNormalisation,
     ) -> Result<Tensor<4>, SegmentError> {
-        let logits = self.network.forward(normalisation.apply(image.clone()));
-        match &self.crf {
-            Some(crf) => Ok(crf.forward(logits, image)?.clamp_min(1e-8).log()),
-            None => Ok(burn::tensor::activation::log_softmax(logits, 1)),
-        }
+        Ok(match self.forward(image, normalisation)? {
+            NetOutput::Marginals(q) => q.clamp_min(1e-8).log(),
+            NetOutput::Scores(logits) => burn::tensor::activation::log_softmax(logits, 1),
+        })
     }
 
     /// Class probabilities [B, L, H, W] of images [B, 3, H, W] (values 0–255): the CRF-RNN's marginals, or the
@@ -124,12 +133,19 @@ impl SegmentationNet {
         image: Tensor<4>,
         normalisation: InputNormalisation,
     ) -> Result<Tensor<4>, SegmentError> {
-        let logits = self.network.forward(normalisation.apply(image.clone()));
-        match &self.crf {
-            Some(crf) => crf.forward(logits, image),
-            None => Ok(channel_softmax(logits)),
-        }
+        Ok(match self.forward(image, normalisation)? {
+            NetOutput::Marginals(q) => q,
+            NetOutput::Scores(logits) => channel_softmax(logits),
+        })
     }
+}
+
+/// What the net computes before any normalisation: marginals (with CRF-RNN) or scores.
+enum NetOutput {
+    /// The CRF-RNN's marginals, already probabilities.
+    Marginals(Tensor<4>),
+    /// The network's class scores (logits).
+    Scores(Tensor<4>),
 }
 
 /// Where probabilities are returned.
