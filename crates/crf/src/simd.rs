@@ -197,19 +197,18 @@ pub(crate) fn transpose_columns<const V: usize>(columns: &Columns<V>) -> [Row<V>
 /// Softmax of each lane over the first `classes` columns, in place (the padding columns come out zero).
 #[inline(always)]
 pub(crate) fn softmax_columns<const V: usize>(columns: &mut Columns<V>, classes: usize) {
-    let kept = classes - LANES * (V - 1);
-    let mut max = f32x8::splat(f32::NEG_INFINITY);
-    for c in columns.iter().flatten().take(classes) {
-        max = max.fast_max(*c);
-    }
+    // Loops over the flat slice: `iter().flatten().take(classes)` compiled to a state machine with several
+    // branches per vector, as many instructions as the exponentials themselves.
+    let (kept, padding) = columns.as_flattened_mut().split_at_mut(classes);
+    let max = kept.iter().fold(f32x8::splat(f32::NEG_INFINITY), |m, &c| m.fast_max(c));
     let mut sum = f32x8::ZERO;
-    for c in columns.iter_mut().flatten().take(classes) {
+    for c in kept.iter_mut() {
         *c = exp_nonpositive(*c - max);
         sum += *c;
     }
-    columns[V - 1][kept..].fill(f32x8::ZERO);
+    padding.fill(f32x8::ZERO);
     let inv = f32x8::ONE / sum;
-    for c in columns.iter_mut().flatten().take(classes) {
+    for c in kept.iter_mut() {
         *c *= inv;
     }
 }
@@ -241,8 +240,9 @@ pub(crate) fn softmax_planes(planes: &mut [&mut [f32]]) {
 /// The first class of maximal value in each lane over the first `classes` columns.
 #[inline(always)]
 pub(crate) fn argmax_columns<const V: usize>(columns: &Columns<V>, classes: usize) -> [i32; LANES] {
-    let (mut best, mut index) = (columns[0][0], f32x8::ZERO);
-    for (c, &v) in columns.iter().flatten().enumerate().take(classes).skip(1) {
+    let kept = &columns.as_flattened()[..classes];
+    let (mut best, mut index) = (kept[0], f32x8::ZERO);
+    for (c, &v) in kept.iter().enumerate().skip(1) {
         let greater = v.simd_gt(best);
         best = greater.bitselect(v, best);
         index = greater.bitselect(f32x8::splat(c as f32), index);

@@ -9,6 +9,9 @@ use wide::f32x8;
 use super::{sum_partials, Lattice, Scaling, NONE};
 use crate::simd::{axpy_row, load_row_masked, Row};
 
+/// Lattice points per parallel task of a blur step.
+const BLUR_BLOCK: usize = 1024;
+
 /// Lattice-sized buffers for [`Lattice::splat_blur_padded`], reused across iterations.
 #[derive(Debug, Default)]
 pub struct PaddedWorkspace {
@@ -38,13 +41,13 @@ impl Lattice {
             buffer.clear();
             buffer.resize(m * V, f32x8::ZERO);
             let rows = buffer.as_chunks_mut::<V>().0;
-            for i in t * chunk..((t + 1) * chunk).min(n) {
-                let x = load_row_masked::<V>(q, i * classes, tail);
-                let s = input_scale.map_or(1.0, |f| f[i]);
-                for r in 0..=d {
-                    let e = i * (d + 1) + r;
-                    axpy_row(&mut rows[self.vertex[e] as usize], self.weight[e] * s, &x);
-                }
+            let points = t * chunk..((t + 1) * chunk).min(n);
+            match d {
+                2 => self.splat_points::<V, 3>(q, classes, tail, input_scale, points, rows),
+                3 => self.splat_points::<V, 4>(q, classes, tail, input_scale, points, rows),
+                5 => self.splat_points::<V, 6>(q, classes, tail, input_scale, points, rows),
+                6 => self.splat_points::<V, 7>(q, classes, tail, input_scale, points, rows),
+                _ => self.splat_points::<V, 0>(q, classes, tail, input_scale, points, rows),
             }
         });
         workspace.values.resize(m * V, f32x8::ZERO);
@@ -54,18 +57,23 @@ impl Lattice {
         let half = f32x8::splat(0.5);
         for j in 0..=d {
             let neighbours = &self.neighbours[j * m..(j + 1) * m];
-            let old = &values;
-            next.par_chunks_mut(V).with_min_len(512).zip(neighbours.par_iter()).enumerate().for_each(
-                |(p, (acc, pair))| {
-                    let mut sum: Row<V> = std::array::from_fn(|k| old[p * V + k]);
-                    for &q in pair {
-                        if q != NONE {
-                            for (k, s) in sum.iter_mut().enumerate() {
-                                *s = old[q as usize * V + k].mul_add(half, *s);
+            let old = values.as_chunks::<V>().0;
+            // Blocks of points per task, each point a whole row: per-point rayon items of V vectors cost more
+            // instructions than the blur itself.
+            let rows = next.as_chunks_mut::<V>().0;
+            rows.par_chunks_mut(BLUR_BLOCK).zip(neighbours.par_chunks(BLUR_BLOCK)).enumerate().for_each(
+                |(b, (out, pairs))| {
+                    for (k, (acc, pair)) in out.iter_mut().zip(pairs).enumerate() {
+                        let mut sum = old[b * BLUR_BLOCK + k];
+                        for &q in pair {
+                            if q != NONE {
+                                for (s, &o) in sum.iter_mut().zip(&old[q as usize]) {
+                                    *s = o.mul_add(half, *s);
+                                }
                             }
                         }
+                        *acc = sum;
                     }
-                    acc.copy_from_slice(&sum);
                 },
             );
             std::mem::swap(&mut values, &mut next);
@@ -73,6 +81,30 @@ impl Lattice {
         workspace.values = values;
         workspace.next = next;
         workspace.alpha = (1.0 / (1.0 + 2f64.powi(-(d as i32)))) as f32;
+    }
+
+    /// Splats `points` into `rows`, each through its `R` simplex vertices (0: d + 1 found at run time). With
+    /// `R` a constant the vertex loop unrolls, without bounds checks on the vertex and weight slices.
+    #[inline(always)]
+    fn splat_points<const V: usize, const R: usize>(
+        &self,
+        q: &[f32],
+        classes: usize,
+        tail: f32x8,
+        input_scale: Option<&[f32]>,
+        points: std::ops::Range<usize>,
+        rows: &mut [Row<V>],
+    ) {
+        let r = if R == 0 { self.d + 1 } else { R };
+        let vertices = self.vertex[points.start * r..points.end * r].chunks_exact(r);
+        let weights = self.weight[points.start * r..points.end * r].chunks_exact(r);
+        for ((i, vertices), weights) in points.zip(vertices).zip(weights) {
+            let x = load_row_masked::<V>(q, i * classes, tail);
+            let s = input_scale.map_or(1.0, |f| f[i]);
+            for (&p, &b) in vertices.iter().zip(weights) {
+                axpy_row(&mut rows[p as usize], b * s, &x);
+            }
+        }
     }
 
     /// Point i's filtered values `s_out_i (α Σ_r b_r V(v_r) − w_self_i s_in_i q_i)` after
@@ -85,17 +117,31 @@ impl Lattice {
         q_i: impl FnOnce() -> Row<V>,
         scaling: &Scaling,
     ) -> Row<V> {
-        let d = self.d;
         let s_out = scaling.output.map_or(1.0, |f| f[i]);
         let scale = workspace.alpha * s_out;
-        let mut acc = [f32x8::ZERO; V];
-        let e = i * (d + 1);
-        for (&p, &b) in self.vertex[e..e + d + 1].iter().zip(&self.weight[e..e + d + 1]) {
-            axpy_row(&mut acc, b * scale, &workspace.values.as_chunks::<V>().0[p as usize]);
-        }
+        let values = workspace.values.as_chunks::<V>().0;
+        // The same branch for every point of a lattice: predicted, and it lets the vertex loop unroll.
+        let mut acc = match self.d {
+            2 => self.interpolate::<V, 3>(values, i, scale),
+            3 => self.interpolate::<V, 4>(values, i, scale),
+            5 => self.interpolate::<V, 6>(values, i, scale),
+            6 => self.interpolate::<V, 7>(values, i, scale),
+            _ => self.interpolate::<V, 0>(values, i, scale),
+        };
         if let Some(w) = scaling.subtract_self {
             let s_in = scaling.input.map_or(1.0, |f| f[i]);
             axpy_row(&mut acc, -(w[i] * s_in * s_out), &q_i());
+        }
+        acc
+    }
+
+    /// `scale Σ_r b_r V(v_r)` over point i's `R` simplex vertices (0: d + 1 found at run time).
+    #[inline(always)]
+    fn interpolate<const V: usize, const R: usize>(&self, values: &[Row<V>], i: usize, scale: f32) -> Row<V> {
+        let r = if R == 0 { self.d + 1 } else { R };
+        let mut acc = [f32x8::ZERO; V];
+        for (&p, &b) in self.vertex[i * r..i * r + r].iter().zip(&self.weight[i * r..i * r + r]) {
+            axpy_row(&mut acc, b * scale, &values[p as usize]);
         }
         acc
     }

@@ -219,14 +219,14 @@ impl<'a, const V: usize> Step<'a, V> {
                 let mut columns = self.pairwise_columns(i0);
                 if let Energies::Interleaved(u) = unary {
                     let rows: [Row<V>; 8] = std::array::from_fn(|r| simd::load_row::<V>(u, (i0 + r) * l));
-                    for (z, &uv) in columns.iter_mut().flatten().zip(simd::transpose_rows(&rows).iter().flatten()) {
+                    for (z, &uv) in columns.as_flattened_mut().iter_mut().zip(simd::transpose_rows(&rows).as_flattened()) {
                         *z -= uv;
                     }
                 }
                 columns
             };
             if let Energies::Planar(u) = unary {
-                for (c, z) in columns.iter_mut().flatten().enumerate().take(l) {
+                for (c, z) in columns.as_flattened_mut()[..l].iter_mut().enumerate() {
                     *z -= simd::load_row::<1>(u, c * n + i0)[0];
                 }
             }
@@ -240,7 +240,7 @@ impl<'a, const V: usize> Step<'a, V> {
                     }
                 }
                 BlockOut::Planes(planes, labels) => {
-                    for (plane, z) in planes.iter_mut().zip(columns.iter().flatten()) {
+                    for (plane, z) in planes.iter_mut().zip(columns.as_flattened()) {
                         plane[k..k + 8].copy_from_slice(&z.to_array());
                     }
                     labels[k..k + 8].copy_from_slice(&simd::argmax_columns(&columns, l));
