@@ -30,6 +30,25 @@ const PATH_SET_AXES: usize = 7;
 /// Pixels per parallel task of the per-pixel passes.
 const PIXELS_PER_TASK: usize = 4096;
 
+/// A pixel's `K_ii = α Σ_{r ≤ s} b_r b_s P_rs` from its barycentric weights `b` (d + 1) and its simplex's path
+/// weights `paths` in block order: for each vertex r its own paths, then the paths between r and each later vertex
+/// s (both ways).
+#[inline(always)]
+fn diagonal(b: &[f32], paths: &[f64]) -> f32 {
+    let alpha = 1.0 / (1.0 + halves()[b.len() - 1]);
+    let (mut sum, mut next) = (0.0f64, 0);
+    for (r, &br) in b.iter().enumerate() {
+        let br = br as f64;
+        sum += br * br * paths[next];
+        next += 1;
+        for &bs in &b[r + 1..] {
+            sum += br * bs as f64 * paths[next];
+            next += 1;
+        }
+    }
+    (alpha * sum) as f32
+}
+
 /// 2^-k for a path of k steps (`powi` with a run-time exponent is a library call per path).
 #[inline]
 fn halves() -> [f64; MAX_DIM + 2] {
@@ -255,29 +274,48 @@ impl Lattice {
 
     /// [`Lattice::self_weights`] with every path looked up in [`Lattice::path_sets`]: a few bit tests per pixel.
     fn self_weights_from_path_sets(&self) -> Vec<f32> {
-        let v = self.d + 1;
+        match self.d + 1 {
+            2 => self.path_set_weights::<2>(),
+            3 => self.path_set_weights::<3>(),
+            4 => self.path_set_weights::<4>(),
+            5 => self.path_set_weights::<5>(),
+            6 => self.path_set_weights::<6>(),
+            _ => self.path_set_weights::<PATH_SET_AXES>(),
+        }
+    }
+
+    /// [`Lattice::self_weights_from_path_sets`] for `V = d + 1` axes. With V a constant the vertex pairs unroll
+    /// and, up to six axes, every mask is below 64: the bit tests are shifts of one word instead of a u128's
+    /// (one pixel's simplex block went from about 1300 instructions to a third of that).
+    fn path_set_weights<const V: usize>(&self) -> Vec<f32> {
+        debug_assert_eq!(V, self.d + 1);
         let sets = self.path_sets();
-        let full = (1u32 << v) - 1;
+        let full = (1u32 << V) - 1;
         let halves = halves();
-        let has = |set: u128, mask: u32| ((set >> mask) & 1) as u32;
+        let has = |set: u128, mask: u32| {
+            let bit = if V < PATH_SET_AXES { (set as u64) >> mask } else { (set >> mask) as u64 };
+            (bit & 1) as u32
+        };
         let mut self_weights = vec![0f32; self.n];
         self_weights.par_chunks_mut(PIXELS_PER_TASK).enumerate().for_each(|(k, chunk)| {
-            let mut paths = [0f64; PATH_SET_AXES * (PATH_SET_AXES + 1) / 2];
-            let mut previous: &[u32] = &[];
-            for (j, out) in chunk.iter_mut().enumerate() {
-                let i = k * PIXELS_PER_TASK + j;
-                let vertices = &self.vertex[i * v..(i + 1) * v];
+            let mut block = [0f64; PATH_SET_AXES * (PATH_SET_AXES + 1) / 2];
+            let paths = &mut block[..V * (V + 1) / 2];
+            let first = k * PIXELS_PER_TASK;
+            let vertices = self.vertex[first * V..(first + chunk.len()) * V].as_chunks::<V>().0;
+            let edge_axes = self.step_axis[first * V..(first + chunk.len()) * V].as_chunks::<V>().0;
+            let weights = self.weight[first * V..(first + chunk.len()) * V].as_chunks::<V>().0;
+            let mut previous = None;
+            for (((out, vertices), edge_axes), b) in chunk.iter_mut().zip(vertices).zip(edge_axes).zip(weights) {
                 // The same block of path weights, in the same order, as `self_weights_by_walks` builds; image
                 // neighbours often share their simplex, whose block is then still in `paths`.
-                if vertices != previous {
-                    let edge_axes = &self.step_axis[i * v..(i + 1) * v];
+                if previous != Some(vertices) {
                     let mut next = 0;
-                    for r in 0..v {
+                    for r in 0..V {
                         let [down_r, up_r] = sets[vertices[r] as usize];
-                        paths[next] = 1.0 + halves[v] * (has(up_r, full) + has(down_r, full)) as f64;
+                        paths[next] = 1.0 + halves[V] * (has(up_r, full) + has(down_r, full)) as f64;
                         next += 1;
                         let mut edges = 0u32;
-                        for s in r + 1..v {
+                        for s in r + 1..V {
                             edges |= 1 << edge_axes[s - 1];
                             let rest = full ^ edges;
                             let [down_s, up_s] = sets[vertices[s] as usize];
@@ -289,9 +327,9 @@ impl Lattice {
                             next += 1;
                         }
                     }
-                    previous = vertices;
+                    previous = Some(vertices);
                 }
-                *out = self.diagonal(i, &paths[..v * (v + 1) / 2]);
+                *out = diagonal(b, paths);
             }
         });
         self_weights
@@ -324,26 +362,6 @@ impl Lattice {
             });
         }
         sets
-    }
-
-    /// Pixel i's `K_ii = α Σ_{r ≤ s} b_r b_s P_rs` from its simplex's path weights `paths` in block order: for
-    /// each vertex r its own paths, then the paths between r and each later vertex s (both ways).
-    #[inline]
-    fn diagonal(&self, i: usize, paths: &[f64]) -> f32 {
-        let d = self.d;
-        let alpha = 1.0 / (1.0 + halves()[d]);
-        let b = &self.weight[i * (d + 1)..(i + 1) * (d + 1)];
-        let (mut sum, mut next) = (0.0f64, 0);
-        for r in 0..=d {
-            let br = b[r] as f64;
-            sum += br * br * paths[next];
-            next += 1;
-            for &bs in &b[r + 1..] {
-                sum += br * bs as f64 * paths[next];
-                next += 1;
-            }
-        }
-        (alpha * sum) as f32
     }
 
     /// [`Lattice::self_weights`] by walking every path through the neighbour table (any dimension).
@@ -453,7 +471,7 @@ impl Lattice {
                     };
                     &blocks[at..at + size]
                 };
-                *out = self.diagonal(i, paths);
+                *out = diagonal(&self.weight[i * v..(i + 1) * v], paths);
             }
         });
         self_weights
