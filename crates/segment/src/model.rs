@@ -8,8 +8,6 @@ use std::path::{Path, PathBuf};
 
 use burn::module::Module;
 use burn::store::{ModuleSnapshot, SafetensorsStore};
-use burn::tensor::module::interpolate;
-use burn::tensor::ops::{InterpolateMode, InterpolateOptions};
 use burn::tensor::{Device, Tensor, TensorData};
 use matfusion_core::material::{Material, NUM_MATERIALS};
 use matfusion_core::{ClassProbabilities, Image};
@@ -320,7 +318,8 @@ pub fn image_tensor(rgb: &Image<u8>, device: &Device) -> Tensor<4> {
     Tensor::from_data(TensorData::new(planar, [1, 3, h, w]), device)
 }
 
-/// Bilinear resize of [B, C, H, W] to [B, C, h, w] (pixel centres aligned).
+/// Bilinear resize of [B, C, H, W] to [B, C, h, w], corners aligned (burn's default, which the models were trained
+/// with; on the CPU at inference [`crate::nets::cpu_resize::bilinear_resize`], the same values).
 pub fn resize(t: Tensor<4>, h: usize, w: usize) -> Tensor<4> {
-    interpolate(t, InterpolateOptions::new(InterpolateMode::Bilinear).with_output_size([h, w]))
+    crate::nets::cpu_resize::bilinear_resize(t, h, w)
 }

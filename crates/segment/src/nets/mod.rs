@@ -3,6 +3,7 @@
 
 pub mod cpu_conv;
 pub mod cpu_pool;
+pub mod cpu_resize;
 pub mod cpu_upsample;
 pub mod efficientnet;
 pub mod head;
