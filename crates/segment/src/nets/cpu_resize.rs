@@ -46,6 +46,9 @@ impl ResizeBackend for Flex {
         let (&[batch, channels, h, w], Some(values)) = (dims, x.as_slice::<f32>()) else {
             return Flex::interpolate(x, size, options(size));
         };
+        if h == 0 || w == 0 || size.contains(&0) {
+            return Flex::interpolate(x, size, options(size));
+        }
         let out = resize_planes(values, batch * channels, [h, w], size, true);
         let shape = vec![batch, channels, size[0], size[1]];
         FlexTensor::new(Bytes::from_elems(out), Layout::contiguous(shape.into()), DType::F32)
