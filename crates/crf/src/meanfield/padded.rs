@@ -219,7 +219,9 @@ impl<'a, const V: usize> Step<'a, V> {
                 let mut columns = self.pairwise_columns(i0);
                 if let Energies::Interleaved(u) = unary {
                     let rows: [Row<V>; 8] = std::array::from_fn(|r| simd::load_row::<V>(u, (i0 + r) * l));
-                    for (z, &uv) in columns.as_flattened_mut().iter_mut().zip(simd::transpose_rows(&rows).as_flattened()) {
+                    for (z, &uv) in
+                        columns.as_flattened_mut().iter_mut().zip(simd::transpose_rows(&rows).as_flattened())
+                    {
                         *z -= uv;
                     }
                 }
