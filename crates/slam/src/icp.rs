@@ -4,9 +4,10 @@
 
 use matfusion_core::se3::se3_exp;
 use matfusion_core::Pose;
-use nalgebra::{Matrix6, Vector3, Vector6};
+use nalgebra::{Matrix3, Matrix6, Vector3, Vector6};
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
+use wide::f32x8;
 
 use crate::pyramid::{FramePyramid, Level};
 
@@ -104,18 +105,17 @@ impl Normal {
         visible: 0,
     };
 
-    /// Adds one image row's sums.
+    /// Adds one image row's sums, each lane's in f64.
     fn add_row(&mut self, row: &RowSums) {
-        let mut k = 0;
-        for r in 0..6 {
-            for c in r..6 {
-                self.geometric_h[k] += row.geometric[r][c] as f64;
-                self.photometric_h[k] += row.photometric[r][c] as f64;
-                k += 1;
-            }
-            self.b[r] += (row.geometric[r][6] + row.photometric[r][6]) as f64;
+        let total = |v: f32x8| v.to_array().iter().map(|&x| x as f64).sum::<f64>();
+        for k in 0..21 {
+            self.geometric_h[k] += total(row.geometric[k]);
+            self.photometric_h[k] += total(row.photometric[k]);
         }
-        self.squared_residual += row.squared_residual as f64;
+        for r in 0..6 {
+            self.b[r] += total(row.geometric[21 + r]) + total(row.photometric[21 + r]);
+        }
+        self.squared_residual += total(row.squared_residual);
         self.correspondences += row.correspondences;
         self.visible += row.visible;
     }
@@ -150,75 +150,112 @@ impl Normal {
     }
 }
 
-/// The sums of one image row in f32, added to the f64 [`Normal`] once per row: a row holds at most a few hundred
-/// residuals, which f32 sums to about 1e-5 relative precision, and the 6 × 8 layout (Jacobian row and residual side
-/// by side) makes each residual six 8-lane fused multiply-adds instead of 27 scalar f64 updates.
+/// The sums of one image row in f32, one pixel of each group of eight per lane, added to the f64 [`Normal`] once
+/// per row: a lane holds at most a few dozen residuals, which f32 sums to about 1e-6 relative precision.
 #[derive(Clone, Copy)]
 struct RowSums {
-    /// `Σ w jᵣ [j₀ … j₅, e, 0]` for each Jacobian entry r: columns 0–5 are `Jᵀ W J`, column 6 is `Jᵀ W e`.
-    geometric: [[f32; 8]; 6],
-    photometric: [[f32; 8]; 6],
-    squared_residual: f32,
+    /// `Σ w jᵣ j_c` for the 21 entries of the upper triangle, then `Σ w jᵣ e` for r = 0…5.
+    geometric: [f32x8; 27],
+    photometric: [f32x8; 27],
+    squared_residual: f32x8,
     correspondences: usize,
     visible: usize,
 }
 
 impl RowSums {
     const ZERO: RowSums = RowSums {
-        geometric: [[0.0; 8]; 6],
-        photometric: [[0.0; 8]; 6],
-        squared_residual: 0.0,
+        geometric: [f32x8::ZERO; 27],
+        photometric: [f32x8::ZERO; 27],
+        squared_residual: f32x8::ZERO,
         correspondences: 0,
         visible: 0,
     };
 
-    /// Adds one residual `e` with Jacobian row `j` and weight `w`.
-    #[inline]
-    fn push(sums: &mut [[f32; 8]; 6], j: &[f32; 6], e: f32, w: f32) {
-        let x = [j[0], j[1], j[2], j[3], j[4], j[5], e, 0.0];
-        for (row, &jr) in sums.iter_mut().zip(j) {
-            let s = w * jr;
-            for (a, &xc) in row.iter_mut().zip(&x) {
-                *a = xc.mul_add(s, *a);
+    /// Adds eight residuals `e` with Jacobian rows `j` and weights `w` (zero in lanes that hold no residual).
+    #[inline(always)]
+    fn push(sums: &mut [f32x8; 27], j: &[f32x8; 6], e: f32x8, w: f32x8) {
+        let wj: [f32x8; 6] = std::array::from_fn(|r| w * j[r]);
+        let mut k = 0;
+        for r in 0..6 {
+            for &jc in &j[r..] {
+                sums[k] = wj[r].mul_add(jc, sums[k]);
+                k += 1;
             }
+            sums[21 + r] = wj[r].mul_add(e, sums[21 + r]);
         }
     }
 }
 
-/// Huber weight `min(1, k / |e|)`, written without a branch: the residuals fall on both sides of `k` at random, and
-/// the mispredicted branch cost more than the division done for every residual. (`f32::min` returns 1 for the NaN
-/// of 0 / 0, as the branch did for `|e| ≤ k`.)
-#[inline]
-fn huber(e: f32, k: f32) -> f32 {
-    (k / e.abs()).min(1.0)
+/// Huber weight `min(1, k / |e|)`, written without a branch (`min` returns 1 for the NaN of 0 / 0).
+#[inline(always)]
+fn huber(e: f32x8, k: f32x8) -> f32x8 {
+    (k / e.abs()).min(f32x8::ONE)
 }
 
-/// `[v, q × v]`: the Jacobian row of `v · q` under a left perturbation `q ← exp(δ) q`, `δ = [ρ; ω]`.
-#[inline]
-fn row(v: &Vector3<f32>, q: &Vector3<f32>) -> [f32; 6] {
-    let c = q.cross(v);
-    [v.x, v.y, v.z, c.x, c.y, c.z]
+/// Eight 3-vectors, one per lane.
+#[derive(Clone, Copy)]
+struct Vec3x8 {
+    x: f32x8,
+    y: f32x8,
+    z: f32x8,
 }
 
-/// Bilinear sample of intensity and its gradient, `None` outside the interior.
-#[inline]
-fn sample(level: &Level, u: f32, v: f32) -> Option<(f32, [f32; 2])> {
-    let (x0, y0) = (u.floor(), v.floor());
-    if x0 < 1.0 || y0 < 1.0 || x0 + 2.0 >= level.width as f32 || y0 + 2.0 >= level.height as f32 {
-        return None;
+impl Vec3x8 {
+    /// `points[k]` for each lane's index.
+    #[inline(always)]
+    fn gather(points: &[Vector3<f32>], index: &[usize; 8]) -> Self {
+        // Plain loops into arrays: `array::map` and `from_fn` left a call and a drain guard per gather here.
+        let (mut x, mut y, mut z) = ([0f32; 8], [0f32; 8], [0f32; 8]);
+        for l in 0..8 {
+            let p = points[index[l]];
+            (x[l], y[l], z[l]) = (p.x, p.y, p.z);
+        }
+        Vec3x8 { x: f32x8::new(x), y: f32x8::new(y), z: f32x8::new(z) }
     }
-    let (ax, ay) = (u - x0, v - y0);
-    let i = y0 as usize * level.width + x0 as usize;
-    let wts = [(1.0 - ax) * (1.0 - ay), ax * (1.0 - ay), (1.0 - ax) * ay, ax * ay];
-    let idx = [i, i + 1, i + level.width, i + level.width + 1];
-    let mut value = 0.0;
-    let mut grad = [0.0; 2];
-    for (w, &k) in wts.iter().zip(&idx) {
-        value += w * level.intensity[k];
-        grad[0] += w * level.gradient[k][0];
-        grad[1] += w * level.gradient[k][1];
+
+    #[inline(always)]
+    fn dot(&self, o: &Vec3x8) -> f32x8 {
+        self.x * o.x + self.y * o.y + self.z * o.z
     }
-    Some((value, grad))
+
+    #[inline(always)]
+    fn sub(&self, o: &Vec3x8) -> Vec3x8 {
+        Vec3x8 { x: self.x - o.x, y: self.y - o.y, z: self.z - o.z }
+    }
+
+    /// `m v + t`.
+    #[inline(always)]
+    fn transform(m: &Matrix3<f32>, v: &Vec3x8, t: [f32; 3]) -> Vec3x8 {
+        let row = |r: usize| {
+            let s = |c: usize| f32x8::splat(m[(r, c)]);
+            s(0) * v.x + s(1) * v.y + s(2) * v.z + f32x8::splat(t[r])
+        };
+        Vec3x8 { x: row(0), y: row(1), z: row(2) }
+    }
+
+    /// `[v, q × v]`: the Jacobian row of `v · q` under a left perturbation `q ← exp(δ) q`, `δ = [ρ; ω]`.
+    #[inline(always)]
+    fn jacobian(v: &Vec3x8, q: &Vec3x8) -> [f32x8; 6] {
+        [v.x, v.y, v.z, q.y * v.z - q.z * v.y, q.z * v.x - q.x * v.z, q.x * v.y - q.y * v.x]
+    }
+}
+
+/// `values[k]` for each lane's index.
+#[inline(always)]
+fn gather(values: &[f32], index: &[usize; 8]) -> f32x8 {
+    let mut lanes = [0f32; 8];
+    for (lane, &k) in lanes.iter_mut().zip(index) {
+        *lane = values[k];
+    }
+    f32x8::new(lanes)
+}
+
+/// Lane-wise index `y · width + x` of integral, in-range coordinates, 0 where `mask` is off (a safe index whose
+/// value is masked out afterwards). Masks are lanes of all ones or all zeros, so `mask & x` is x or 0.
+#[inline(always)]
+fn lane_index(x: f32x8, y: f32x8, width: usize, mask: f32x8) -> [usize; 8] {
+    let (x, y, on) = (x.to_array(), y.to_array(), mask.to_bitmask());
+    std::array::from_fn(|l| if on & (1 << l) != 0 { y[l] as usize * width + x[l] as usize } else { 0 })
 }
 
 struct LevelParams {
@@ -230,11 +267,14 @@ struct LevelParams {
     noise_depth: f32,
 }
 
-/// One linearisation of both terms at `reference_from_current` over all current pixels of a level.
+/// One linearisation of both terms at `reference_from_current` over all current pixels of a level: each row's
+/// pixels eight at a time, one per lane, the tests as lane masks instead of branches (depth edges and holes made
+/// the branches of a pixel-by-pixel loop unpredictable) and only the lookups into the images lane by lane.
 fn linearise(reference: &Level, current: &Level, pose: &Pose, p: &LevelParams) -> Normal {
     let rotation = pose.rotation.to_rotation_matrix().matrix().cast::<f32>();
-    let translation = pose.translation.vector.cast::<f32>();
-    let cam = reference.camera;
+    let t = pose.translation.vector.cast::<f32>();
+    let translation = [t.x, t.y, t.z];
+    let columns = current.width.div_ceil(p.stride);
     (0..current.height.div_ceil(p.stride))
         .into_par_iter()
         .fold(
@@ -242,74 +282,123 @@ fn linearise(reference: &Level, current: &Level, pose: &Pose, p: &LevelParams) -
             |mut acc, row_index| {
                 let y = row_index * p.stride;
                 let mut sums = RowSums::ZERO;
-                for x in (0..current.width).step_by(p.stride) {
-                    let i = y * current.width + x;
-                    let pc = current.points[i];
-                    if pc.z <= 0.0 {
-                        continue;
-                    }
-                    let q = rotation * pc + translation;
-                    if q.z <= 0.0 {
-                        continue;
-                    }
-                    let u = cam.fx * q.x / q.z + cam.cx;
-                    let v = cam.fy * q.y / q.z + cam.cy;
-                    // Nearest pixel by truncation after the half-pixel shift (f32::round is a libm call here).
-                    if !(u >= -0.5 && v >= -0.5) {
-                        continue;
-                    }
-                    let (ur, vr) = ((u + 0.5) as usize, (v + 0.5) as usize);
-                    if ur >= reference.width || vr >= reference.height {
-                        continue;
-                    }
-                    let k = vr * reference.width + ur;
-                    let r = reference.points[k];
-                    let occluded = r.z > 0.0 && (q.z - r.z).abs() > p.max_distance;
-                    // σ(z) relative to σ(noise_depth) (see IcpConfig::noise_depth_m); the geometric Huber threshold scales with
-                    // it (the intensity noise does not grow with depth).
-                    let sigma = if q.z > p.noise_depth && p.noise_depth > 0.0 {
-                        let ratio = q.z / p.noise_depth;
-                        ratio * ratio
-                    } else {
-                        1.0
-                    };
-                    let noise_weight = 1.0 / (sigma * sigma);
-                    sums.visible += (r.z > 0.0 && !occluded) as usize;
-                    let n = reference.normals[k];
-                    let nc = current.normals[i];
-                    if r.z > 0.0
-                        && n.z != 0.0
-                        && nc.z != 0.0
-                        && !occluded
-                        && (rotation * nc).dot(&n) >= p.min_normal_cos
-                    {
-                        let diff = q - r;
-                        if diff.norm_squared() <= p.max_distance * p.max_distance {
-                            let e = n.dot(&diff);
-                            let j = row(&n, &q);
-                            let w = huber(e, p.huber * sigma) * noise_weight;
-                            RowSums::push(&mut sums.geometric, &j, e, w);
-                            sums.squared_residual += e * e;
-                            sums.correspondences += 1;
-                        }
-                    }
-                    if p.photometric_weight > 0.0 && !occluded {
-                        if let Some((value, [gx, gy])) = sample(reference, u, v) {
-                            let lambda = p.photometric_weight;
-                            let e = lambda * (value - current.intensity[i]);
-                            let inv_z = 1.0 / q.z;
-                            let (dx, dy) = (gx * cam.fx * inv_z, gy * cam.fy * inv_z);
-                            let d = Vector3::new(dx, dy, -(dx * q.x + dy * q.y) * inv_z) * lambda;
-                            let w = huber(e, p.huber) * noise_weight;
-                            RowSums::push(&mut sums.photometric, &row(&d, &q), e, w);
-                        }
-                    }
+                for first in (0..columns).step_by(8) {
+                    let lanes = (columns - first).min(8);
+                    let index: [usize; 8] =
+                        std::array::from_fn(|l| y * current.width + (first + l.min(lanes - 1)) * p.stride);
+                    linearise_lanes(reference, current, &rotation, translation, p, index, lanes, &mut sums);
                 }
                 acc.add_row(&sums);
                 acc
             },
         )
         .reduce(|| Normal::ZERO, Normal::merge)
+}
+
+/// The residuals of the current pixels `index` (the first `lanes` of them) into `sums`.
+#[allow(clippy::too_many_arguments)]
+#[inline(always)]
+fn linearise_lanes(
+    reference: &Level,
+    current: &Level,
+    rotation: &Matrix3<f32>,
+    translation: [f32; 3],
+    p: &LevelParams,
+    index: [usize; 8],
+    lanes: usize,
+    sums: &mut RowSums,
+) {
+    let cam = reference.camera;
+    let splat = f32x8::splat;
+    let zero = f32x8::ZERO;
+    let in_row = f32x8::new(std::array::from_fn(|l| l as f32)).simd_lt(splat(lanes as f32));
+    let pc = Vec3x8::gather(&current.points, &index);
+    let q = Vec3x8::transform(rotation, &pc, translation);
+    let u = splat(cam.fx) * q.x / q.z + splat(cam.cx);
+    let v = splat(cam.fy) * q.y / q.z + splat(cam.cy);
+    // Nearest reference pixel: (u + ½, v + ½) truncated, inside the image (NaN and ±∞ fail every comparison).
+    let (us, vs) = (u + splat(0.5), v + splat(0.5));
+    let projected = in_row
+        & pc.z.simd_gt(zero)
+        & q.z.simd_gt(zero)
+        & us.simd_ge(zero)
+        & vs.simd_ge(zero)
+        & us.simd_lt(splat(reference.width as f32))
+        & vs.simd_lt(splat(reference.height as f32));
+    if projected.to_bitmask() == 0 {
+        return;
+    }
+    let k = lane_index(us.trunc(), vs.trunc(), reference.width, projected);
+    let r = Vec3x8::gather(&reference.points, &k);
+    let has_depth = r.z.simd_gt(zero);
+    let occluded = has_depth & (q.z - r.z).abs().simd_gt(splat(p.max_distance));
+    let unoccluded = projected & !occluded;
+    // σ(z) relative to σ(noise_depth) (see IcpConfig::noise_depth_m); the geometric Huber threshold scales with it
+    // (the intensity noise does not grow with depth).
+    let sigma = if p.noise_depth > 0.0 {
+        let ratio = q.z / splat(p.noise_depth);
+        q.z.simd_gt(splat(p.noise_depth)).bitselect(ratio * ratio, f32x8::ONE)
+    } else {
+        f32x8::ONE
+    };
+    let noise_weight = f32x8::ONE / (sigma * sigma);
+    sums.visible += (unoccluded & has_depth).to_bitmask().count_ones() as usize;
+
+    let n = Vec3x8::gather(&reference.normals, &k);
+    let nc = Vec3x8::gather(&current.normals, &index);
+    let diff = q.sub(&r);
+    let geometric = unoccluded
+        & has_depth
+        & n.z.simd_ne(zero)
+        & nc.z.simd_ne(zero)
+        & Vec3x8::transform(rotation, &nc, [0.0; 3]).dot(&n).simd_ge(splat(p.min_normal_cos))
+        & diff.dot(&diff).simd_le(splat(p.max_distance * p.max_distance));
+    let found = geometric.to_bitmask();
+    if found != 0 {
+        let e = geometric & n.dot(&diff);
+        let w = geometric & (huber(e, splat(p.huber) * sigma) * noise_weight);
+        RowSums::push(&mut sums.geometric, &Vec3x8::jacobian(&n, &q), e, w);
+        sums.squared_residual = e.mul_add(e, sums.squared_residual);
+        sums.correspondences += found.count_ones() as usize;
+    }
+
+    if p.photometric_weight > 0.0 {
+        // Bilinear samples of intensity and gradient need the 2 × 2 neighbourhood inside the image's interior.
+        let (x0, y0) = (u.floor(), v.floor());
+        let photometric = unoccluded
+            & x0.simd_ge(f32x8::ONE)
+            & y0.simd_ge(f32x8::ONE)
+            & (x0 + splat(2.0)).simd_lt(splat(reference.width as f32))
+            & (y0 + splat(2.0)).simd_lt(splat(reference.height as f32));
+        if photometric.to_bitmask() == 0 {
+            return;
+        }
+        let base = lane_index(x0, y0, reference.width, photometric);
+        let (ax, ay) = (u - x0, v - y0);
+        let (one, width) = (f32x8::ONE, reference.width);
+        let taps = [(0, (one - ax) * (one - ay)), (1, ax * (one - ay)), (width, (one - ax) * ay), (width + 1, ax * ay)];
+        let (mut value, mut gx, mut gy) = (zero, zero, zero);
+        for (offset, weight) in taps {
+            let (mut i, mut g0, mut g1) = ([0f32; 8], [0f32; 8], [0f32; 8]);
+            for l in 0..8 {
+                let at = base[l] + offset;
+                i[l] = reference.intensity[at];
+                [g0[l], g1[l]] = reference.gradient[at];
+            }
+            value = weight.mul_add(f32x8::new(i), value);
+            gx = weight.mul_add(f32x8::new(g0), gx);
+            gy = weight.mul_add(f32x8::new(g1), gy);
+        }
+        let lambda = splat(p.photometric_weight);
+        let e = photometric & (lambda * (value - gather(&current.intensity, &index)));
+        let inv_z = f32x8::ONE / q.z;
+        let (dx, dy) = (gx * splat(cam.fx) * inv_z, gy * splat(cam.fy) * inv_z);
+        let d = Vec3x8 { x: dx * lambda, y: dy * lambda, z: -(dx * q.x + dy * q.y) * inv_z * lambda };
+        let w = photometric & (huber(e, splat(p.huber)) * noise_weight);
+        // Lanes without a sample may hold non-finite Jacobians (q.z = 0); theirs are zeroed with the weight.
+        let j = Vec3x8::jacobian(&d, &q).map(|j| photometric & j);
+        RowSums::push(&mut sums.photometric, &j, e, w);
+    }
 }
 
 /// The damped Gauss–Newton update of one linearisation: a small ridge keeps directions the view does not constrain
@@ -382,5 +471,155 @@ pub fn align(reference: &FramePyramid, current: &FramePyramid, initial: &Pose, c
         correspondences: finest.correspondences,
         hessian,
         success,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::pyramid::PyramidConfig;
+    use matfusion_core::se3::se3_exp;
+    use matfusion_synth::{Preset, Sequence, SynthConfig, TextureLibrary, TextureSearch};
+
+    /// Adds `w j jᵀ` and `w j e` in f64.
+    fn push(h: &mut [f64; 21], b: &mut [f64; 6], j: [f32; 6], e: f32, w: f32) {
+        let mut k = 0;
+        for r in 0..6 {
+            for c in r..6 {
+                h[k] += (w * j[r] * j[c]) as f64;
+                k += 1;
+            }
+            b[r] += (w * j[r] * e) as f64;
+        }
+    }
+
+    fn jacobian(v: Vector3<f32>, q: Vector3<f32>) -> [f32; 6] {
+        let c = q.cross(&v);
+        [v.x, v.y, v.z, c.x, c.y, c.z]
+    }
+
+    /// [`linearise`] written pixel by pixel, as the tests and branches of the definition read.
+    fn linearise_reference(reference: &Level, current: &Level, pose: &Pose, p: &LevelParams) -> Normal {
+        let rotation = pose.rotation.to_rotation_matrix().matrix().cast::<f32>();
+        let translation = pose.translation.vector.cast::<f32>();
+        let cam = reference.camera;
+        let mut n = Normal::ZERO;
+        for y in (0..current.height).step_by(p.stride) {
+            for x in (0..current.width).step_by(p.stride) {
+                let i = y * current.width + x;
+                let pc = current.points[i];
+                let q = rotation * pc + translation;
+                if pc.z <= 0.0 || q.z <= 0.0 {
+                    continue;
+                }
+                let (u, v) = (cam.fx * q.x / q.z + cam.cx, cam.fy * q.y / q.z + cam.cy);
+                if !(u + 0.5 >= 0.0 && v + 0.5 >= 0.0) {
+                    continue;
+                }
+                let (ur, vr) = ((u + 0.5) as usize, (v + 0.5) as usize);
+                if ur >= reference.width || vr >= reference.height {
+                    continue;
+                }
+                let k = vr * reference.width + ur;
+                let r = reference.points[k];
+                let occluded = r.z > 0.0 && (q.z - r.z).abs() > p.max_distance;
+                let sigma =
+                    if p.noise_depth > 0.0 && q.z > p.noise_depth { (q.z / p.noise_depth).powi(2) } else { 1.0 };
+                let noise_weight = 1.0 / (sigma * sigma);
+                n.visible += (r.z > 0.0 && !occluded) as usize;
+                let (nr, nc) = (reference.normals[k], current.normals[i]);
+                let diff = q - r;
+                if r.z > 0.0
+                    && nr.z != 0.0
+                    && nc.z != 0.0
+                    && !occluded
+                    && (rotation * nc).dot(&nr) >= p.min_normal_cos
+                    && diff.norm_squared() <= p.max_distance * p.max_distance
+                {
+                    let e = nr.dot(&diff);
+                    let w = (p.huber * sigma / e.abs()).min(1.0) * noise_weight;
+                    push(&mut n.geometric_h, &mut n.b, jacobian(nr, q), e, w);
+                    n.squared_residual += (e * e) as f64;
+                    n.correspondences += 1;
+                }
+                let (x0, y0) = (u.floor(), v.floor());
+                let interior =
+                    x0 >= 1.0 && y0 >= 1.0 && x0 + 2.0 < reference.width as f32 && y0 + 2.0 < reference.height as f32;
+                if p.photometric_weight > 0.0 && !occluded && interior {
+                    let (ax, ay) = (u - x0, v - y0);
+                    let at = y0 as usize * reference.width + x0 as usize;
+                    let taps = [
+                        (at, (1.0 - ax) * (1.0 - ay)),
+                        (at + 1, ax * (1.0 - ay)),
+                        (at + reference.width, (1.0 - ax) * ay),
+                        (at + reference.width + 1, ax * ay),
+                    ];
+                    let (mut value, mut g) = (0.0, [0.0f32; 2]);
+                    for (t, wt) in taps {
+                        value += wt * reference.intensity[t];
+                        g[0] += wt * reference.gradient[t][0];
+                        g[1] += wt * reference.gradient[t][1];
+                    }
+                    let lambda = p.photometric_weight;
+                    let e = lambda * (value - current.intensity[i]);
+                    let (dx, dy) = (g[0] * cam.fx / q.z, g[1] * cam.fy / q.z);
+                    let d = Vector3::new(dx, dy, -(dx * q.x + dy * q.y) / q.z) * lambda;
+                    let w = (p.huber / e.abs()).min(1.0) * noise_weight;
+                    let mut b = [0.0; 6];
+                    push(&mut n.photometric_h, &mut b, jacobian(d, q), e, w);
+                    n.b.iter_mut().zip(b).for_each(|(a, v)| *a += v);
+                }
+            }
+        }
+        n
+    }
+
+    fn close(what: &str, a: &[f64], b: &[f64]) {
+        let scale = b.iter().fold(0f64, |m, v| m.max(v.abs())).max(1e-12);
+        for (k, (x, y)) in a.iter().zip(b).enumerate() {
+            assert!((x - y).abs() <= 1e-3 * scale, "{what}[{k}]: {x} vs {y} (largest entry {scale})");
+        }
+    }
+
+    #[test]
+    fn eight_lane_linearisation_matches_a_pixel_by_pixel_reference() {
+        // A noisy synthetic pair (holes, depth edges, occlusions) at a width whose levels and strides leave
+        // partial groups of eight at the ends of rows.
+        let library = TextureLibrary::load(&TextureSearch::default());
+        let config =
+            SynthConfig { preset: Preset::Office, seed: 23, frames: 30, width: 300, height: 228, ..Default::default() };
+        let sequence = Sequence::new(&config, &library).unwrap();
+        let pyramid = PyramidConfig { finest_level: 0, ..Default::default() };
+        let (a, b) = (sequence.rgbd_frame(0).unwrap(), sequence.rgbd_frame(6).unwrap());
+        let (pa, pb) = (FramePyramid::new(&a, &pyramid), FramePyramid::new(&b, &pyramid));
+        let truth = a.ground_truth.unwrap().inverse() * b.ground_truth.unwrap();
+        let nudge = se3_exp(&Vector6::new(0.004, -0.003, 0.006, 0.004, 0.002, -0.003));
+        for pose in [Pose::identity(), truth, nudge * truth] {
+            for (level, (r, c)) in pa.levels.iter().zip(&pb.levels).enumerate() {
+                for (stride, photometric_weight, noise_depth) in
+                    [(1, 0.1, 1.0), (2, 0.1, 1.0), (1, 0.0, 0.0), (3, 0.1, 0.5)]
+                {
+                    let p = LevelParams {
+                        stride,
+                        max_distance: 0.05 * (1 << level) as f32,
+                        min_normal_cos: 30f32.to_radians().cos(),
+                        photometric_weight,
+                        huber: 0.002 * (1 << level) as f32,
+                        noise_depth,
+                    };
+                    let (lanes, pixels) = (linearise(r, c, &pose, &p), linearise_reference(r, c, &pose, &p));
+                    let what =
+                        format!("level {level} ({}×{}), stride {stride}, λ {photometric_weight}", c.width, c.height);
+                    assert!(pixels.correspondences > 50, "{what}: {} correspondences", pixels.correspondences);
+                    // A comparison exactly at a threshold may fall either way after a rounding difference.
+                    assert!(lanes.correspondences.abs_diff(pixels.correspondences) <= 2, "{what}: correspondences");
+                    assert!(lanes.visible.abs_diff(pixels.visible) <= 2, "{what}: visible");
+                    close(&format!("{what}: geometric H"), &lanes.geometric_h, &pixels.geometric_h);
+                    close(&format!("{what}: photometric H"), &lanes.photometric_h, &pixels.photometric_h);
+                    close(&format!("{what}: b"), &lanes.b, &pixels.b);
+                    close(&format!("{what}: squared residual"), &[lanes.squared_residual], &[pixels.squared_residual]);
+                }
+            }
+        }
     }
 }
