@@ -184,6 +184,9 @@ pub struct PoseGraph {
     pub nodes: Vec<Pose>,
     /// The measurements.
     pub edges: Vec<Edge>,
+    /// Per node, the first edge that reached it from an earlier node (a keyframe's edge from the keyframe it was
+    /// tracked against): these form a spanning tree, the chain along which the tracker's poses were composed.
+    tree_edge: Vec<Option<usize>>,
     structure: Option<Structure>,
 }
 
@@ -196,6 +199,7 @@ impl PoseGraph {
     /// Adds a node, returning its index.
     pub fn add_node(&mut self, world_from_node: Pose) -> usize {
         self.nodes.push(world_from_node);
+        self.tree_edge.push(None);
         self.nodes.len() - 1
     }
 
@@ -210,8 +214,39 @@ impl PoseGraph {
                 edge.from, edge.to
             )));
         }
+        if edge.from < edge.to && self.tree_edge[edge.to].is_none() {
+            self.tree_edge[edge.to] = Some(self.edges.len());
+        }
         self.edges.push(edge);
         Ok(())
+    }
+
+    /// First-order covariance of `node(from)⁻¹ node(to)` (in its right tangent space, as edge errors are) when it
+    /// is composed along the spanning tree of tracking edges, each with its own measurement covariance: how far the
+    /// chain between two keyframes can have drifted, by its own edges' certainty. `None` when the two are not
+    /// connected by the tree.
+    pub fn chain_covariance(&self, from: usize, to: usize) -> Option<Matrix6<f64>> {
+        // Walk both ends up to their common ancestor c, composing T(c→a) = Z T(p→a)… from the end: with
+        // Z = Ẑ exp(ε), Ẑ exp(ε) T̂ = Ẑ T̂ exp(Ad(T̂⁻¹) ε), so Σ ← Ad(T̂⁻¹) Σ_Z Ad(T̂⁻¹)ᵀ + Σ.
+        let up = |node: usize, relative: &Pose, sigma: &Matrix6<f64>| -> Option<(usize, Pose, Matrix6<f64>)> {
+            let edge = &self.edges[self.tree_edge.get(node).copied().flatten()?];
+            let parent_from_node = self.nodes[edge.from].inverse() * self.nodes[node];
+            let ad = adjoint(&relative.inverse());
+            let edge_sigma = edge.information.try_inverse()?;
+            Some((edge.from, parent_from_node * relative, ad * edge_sigma * ad.transpose() + sigma))
+        };
+        let (mut a, mut ta, mut sa) = (from, Pose::identity(), Matrix6::zeros());
+        let (mut b, mut tb, mut sb) = (to, Pose::identity(), Matrix6::zeros());
+        while a != b {
+            if a > b {
+                (a, ta, sa) = up(a, &ta, &sa)?;
+            } else {
+                (b, tb, sb) = up(b, &tb, &sb)?;
+            }
+        }
+        // T(from→to) = T(c→from)⁻¹ T(c→to) = T̂ exp(b − Ad(T̂⁻¹) a).
+        let ad = adjoint(&(ta.inverse() * tb).inverse());
+        Some(sb + ad * sa * ad.transpose())
     }
 
     /// Total robust cost at the given poses.
@@ -431,5 +466,74 @@ mod tests {
         for (t, p) in truth.iter().zip(&graph.nodes) {
             assert!((t.inverse() * p).translation.vector.norm() < 1e-6);
         }
+    }
+
+    #[test]
+    fn chain_covariance_matches_sampled_compositions_along_the_tree() {
+        // A tree 0 → 1 → {2, 3 → 4} with one extra edge 2 → 4 outside it: the chain from 2 to 4 runs 2 ← 1 → 3 → 4.
+        let mut state = 0x2545_f491_4f6c_dd1d_u64;
+        let mut uniform = move || {
+            state ^= state << 13;
+            state ^= state >> 7;
+            state ^= state << 17;
+            (state >> 11) as f64 / (1u64 << 53) as f64
+        };
+        let mut normal = move || {
+            let (u, v) = (uniform().max(1e-300), uniform());
+            (-2.0 * u.ln()).sqrt() * (std::f64::consts::TAU * v).cos()
+        };
+        let means = [
+            pose([0.4, 0.1, -0.2, 0.1, 0.3, 0.2]),
+            pose([0.3, -0.2, 0.1, -0.2, 0.1, 0.4]),
+            pose([-0.1, 0.5, 0.2, 0.3, -0.2, -0.1]),
+            pose([0.2, 0.2, 0.3, 0.1, 0.2, -0.3]),
+        ];
+        let parents = [0, 1, 1, 3];
+        let factors: Vec<Matrix6<f64>> = (0..4)
+            .map(|_| {
+                let mut l = Matrix6::zeros();
+                for r in 0..6 {
+                    for c in 0..=r {
+                        l[(r, c)] = 0.01 * normal() + if r == c { 0.02 } else { 0.0 };
+                    }
+                }
+                l
+            })
+            .collect();
+        let mut graph = PoseGraph::new();
+        graph.add_node(Pose::identity());
+        for (k, (mean, &parent)) in means.iter().zip(&parents).enumerate() {
+            let world = graph.nodes[parent] * mean;
+            graph.add_node(world);
+            let information = (factors[k] * factors[k].transpose()).try_inverse().unwrap();
+            graph.add_edge(Edge { from: parent, to: k + 1, measurement: *mean, information, huber: None }).unwrap();
+        }
+        let extra = Edge {
+            from: 2,
+            to: 4,
+            measurement: graph.nodes[2].inverse() * graph.nodes[4],
+            information: Matrix6::identity(),
+            huber: None,
+        };
+        graph.add_edge(extra).unwrap();
+        let predicted = graph.chain_covariance(2, 4).unwrap();
+
+        let expected = graph.nodes[2].inverse() * graph.nodes[4];
+        let samples = 40_000;
+        let mut sampled = Matrix6::zeros();
+        for _ in 0..samples {
+            let z: Vec<Pose> =
+                (0..4).map(|k| means[k] * se3_exp(&(factors[k] * Vector6::from_fn(|_, _| normal())))).collect();
+            // 2 → 4 = (1 → 2)⁻¹ (1 → 3) (3 → 4).
+            let xi = se3_log(&(expected.inverse() * z[1].inverse() * z[2] * z[3]));
+            sampled += xi * xi.transpose() / samples as f64;
+        }
+        let scale = predicted.diagonal().max();
+        assert!(
+            (sampled - predicted).abs().max() < 0.05 * scale,
+            "sampled {sampled:.6}, predicted {predicted:.6} (largest variance {scale:.3e})"
+        );
+        assert!(graph.chain_covariance(4, 2).is_some());
+        assert_eq!(graph.chain_covariance(3, 3), Some(Matrix6::zeros()));
     }
 }

@@ -5,7 +5,7 @@ use std::sync::Arc;
 use std::time::Instant;
 
 use matfusion_core::frame::UndistortMap;
-use matfusion_core::se3::rotation_angle;
+use matfusion_core::se3::{rotation_angle, se3_log};
 use matfusion_core::{DepthImage, PinholeCamera, Pose, RgbdFrame};
 use nalgebra::{Matrix6, Point3};
 use serde::{Deserialize, Serialize};
@@ -56,6 +56,13 @@ pub struct LoopConfig {
     pub gate_deg: f64,
     /// See `gate_m`.
     pub gate_deg_per_motion: f64,
+    /// Second consistency gate: the correction's squared Mahalanobis distance under the covariance the chain of
+    /// tracking edges between the two keyframes has by its own edges' information (plus the closure's own) must not
+    /// exceed this. The motion gate assumes a drift rate; a chain whose alignments were certain drifts far less, and
+    /// on a 600-frame synthetic corridor (seed 33) an aliased closure 0.9 m along the corridor's repeated doors
+    /// passed the motion gate (distance 17–45 σ by the chain) and pulled the trajectory 0.22 m off. The information
+    /// of real alignments is optimistic: true closures on TUM fr1/rpy reach 28, hence 100 rather than χ²₆'s 22.5.
+    pub gate_chi2: f64,
 }
 
 impl Default for LoopConfig {
@@ -75,6 +82,7 @@ impl Default for LoopConfig {
             gate_m_per_motion: 0.05,
             gate_deg: 2.0,
             gate_deg_per_motion: 1.0,
+            gate_chi2: 100.0,
         }
     }
 }
@@ -841,6 +849,19 @@ impl Slam {
         None
     }
 
+    /// Squared Mahalanobis distance of a closure's `correction` of `node(j)⁻¹ node(id)` under the covariance of the
+    /// tracking chain between them plus the closure's own (`information`); 0 without a chain (the motion gate
+    /// alone decides then).
+    fn chain_distance(&self, j: usize, id: usize, correction: &Pose, information: &Matrix6<f64>) -> f64 {
+        let xi = se3_log(correction);
+        let covariance = self
+            .graph
+            .chain_covariance(j, id)
+            .zip(information.try_inverse())
+            .and_then(|(chain, own)| (chain + own).try_inverse());
+        covariance.map_or(0.0, |inverse| (xi.transpose() * inverse * xi)[(0, 0)])
+    }
+
     /// Verifies candidates for the new keyframe `id` and adds their edges; optimises when any was found.
     fn close_loops(&mut self, id: usize, parent: usize) -> Result<usize, SlamError> {
         if !self.config.loops.enabled {
@@ -901,6 +922,9 @@ impl Slam {
                 continue;
             }
             let information = self.information(&icp);
+            if self.chain_distance(j, id, &correction, &information) > config.gate_chi2 {
+                continue;
+            }
             self.graph.add_edge(Edge {
                 from: j,
                 to: id,

@@ -7,12 +7,11 @@ use matfusion_core::{RgbdFrame, StampedPose, Trajectory};
 use matfusion_slam::{run_sequence, Slam, SlamConfig, SlamStats};
 use matfusion_synth::{PathKind, Preset, Sequence, SynthConfig, TextureLibrary, TextureSearch};
 
-/// Runs the tracker (with or without loop closure) on a rendered office loop of `frames` quarter-size frames;
-/// returns each run's ATE (metres) and statistics.
-fn office_loop(frames: usize, runs: &[bool]) -> Vec<(f64, SlamStats)> {
+/// Runs the tracker (with or without loop closure) on a rendered loop of `frames` quarter-size frames; returns each
+/// run's ATE (metres) and statistics.
+fn synthetic_loop(preset: Preset, seed: u64, frames: usize, runs: &[bool]) -> Vec<(f64, SlamStats)> {
     let library = TextureLibrary::load(&TextureSearch::default());
-    let mut config =
-        SynthConfig { preset: Preset::Office, seed: 31, frames, width: 320, height: 240, ..Default::default() };
+    let mut config = SynthConfig { preset, seed, frames, width: 320, height: 240, ..Default::default() };
     config.path.kind = PathKind::Loop;
     let sequence = Sequence::new(&config, &library).unwrap();
     let rendered: Vec<RgbdFrame> = (0..frames).map(|i| sequence.rgbd_frame(i).unwrap()).collect();
@@ -36,7 +35,7 @@ fn office_loop(frames: usize, runs: &[bool]) -> Vec<(f64, SlamStats)> {
 
 #[test]
 fn loop_closure_reduces_drift_on_a_synthetic_loop() {
-    let runs = office_loop(600, &[true, false]);
+    let runs = synthetic_loop(Preset::Office, 31, 600, &[true, false]);
     let ((with_loops, stats), (without, _)) = (&runs[0], &runs[1]);
     assert!(stats.loop_closures > 0, "{stats:?}");
     // Measured: 1.03 mm with loop closure, 2.25 mm without (before the pyramid kept its coarsest level at 40
@@ -51,6 +50,18 @@ fn fast_motion_on_small_frames_keeps_every_frame_near_the_truth() {
     // The same loop in half the frames: twice the motion per frame. Measured: 1.27 mm without loop closure. Before,
     // frames were aligned down to 20×15 pixels and single frames jumped by 13–27 cm (0.139 m); with the pyramid
     // fixed but without the cross-check of RANSAC-started alignments against the prediction, 0.211 m.
-    let (ate, stats) = office_loop(300, &[false]).remove(0);
+    let (ate, stats) = synthetic_loop(Preset::Office, 31, 300, &[false]).remove(0);
     assert!(ate < 0.005, "ATE {ate:.5} m ({stats:?})");
+}
+
+#[test]
+fn aliased_closures_along_a_corridor_are_rejected() {
+    // A corridor repeats its doors: at full size (seed 33, 600 frames) four closures one period (0.9 m) off passed
+    // the motion gate and pulled the trajectory 0.22 m off (2.2 mm without loop closure); the gate on the chain's
+    // own covariance rejects them (0.76 mm with loop closure). Measured here, at quarter size: 1.29 mm with loop
+    // closure, 1.76 mm without; 3.97 mm with loop closure before the gate.
+    let runs = synthetic_loop(Preset::Corridor, 33, 600, &[true, false]);
+    let ((with_loops, stats), (without, _)) = (&runs[0], &runs[1]);
+    let message = format!("ATE {with_loops:.5} m with loop closure, {without:.5} m without ({stats:?})");
+    assert!(with_loops < without, "{message}");
 }
