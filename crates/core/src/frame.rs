@@ -1,6 +1,7 @@
 //! RGB-D frames: colour, depth with its scale, camera, timestamp.
 
 use nalgebra::{Point2, Vector2};
+use rayon::prelude::*;
 
 use crate::{Error, Image, PinholeCamera, Pose, Result, RgbImage};
 
@@ -199,17 +200,20 @@ impl UndistortMap {
         let src = image.data();
         let row = 3 * self.width as usize;
         let mut out = vec![0u8; src.len()];
-        for (dst, &(i, wt)) in out.chunks_exact_mut(3).zip(&self.bilinear) {
-            if i == OUTSIDE {
-                continue;
+        // Rows in parallel: a tracker undistorts every frame before anything else can start on it.
+        out.par_chunks_mut(row).zip(self.bilinear.par_chunks(self.width as usize)).for_each(|(out_row, map_row)| {
+            for (dst, &(i, wt)) in out_row.chunks_exact_mut(3).zip(map_row) {
+                if i == OUTSIDE {
+                    continue;
+                }
+                let base = 3 * i as usize;
+                let taps = [base, base + 3, base + row, base + row + 3];
+                for (c, value) in dst.iter_mut().enumerate() {
+                    let sum: u32 = taps.iter().zip(wt).map(|(&t, w)| src[t + c] as u32 * w as u32).sum();
+                    *value = ((sum + 128) >> 8) as u8;
+                }
             }
-            let base = 3 * i as usize;
-            let taps = [base, base + 3, base + row, base + row + 3];
-            for (c, value) in dst.iter_mut().enumerate() {
-                let sum: u32 = taps.iter().zip(wt).map(|(&t, w)| src[t + c] as u32 * w as u32).sum();
-                *value = ((sum + 128) >> 8) as u8;
-            }
-        }
+        });
         Image::from_vec(self.width, self.height, 3, out).unwrap_or_else(|_| image.clone())
     }
 
