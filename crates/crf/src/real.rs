@@ -120,18 +120,21 @@ fn sum_scalar<T: Real>(values: &[T]) -> T {
     values.iter().fold(T::ZERO, |s, &v| s + v)
 }
 
-/// e^x for x ≤ 0 by range reduction x = k ln 2 + r, |r| ≤ ln 2 / 2, and a degree-6 polynomial for e^r. Written
-/// without casts or NaN-aware min/max so that the compiler vectorises loops over it: k is rounded by adding
-/// 1.5·2^23, whose float bits then hold k as an integer, and 2^k is built from those bits.
+/// e^x for x ≤ 0 by range reduction x = k ln 2 + r, |r| ≤ ln 2 / 2, and a degree-6 polynomial for e^r in Horner
+/// form, every step a fused multiply-add (9 fewer operations than separate products and sums, and one rounding
+/// each). Written without casts or NaN-aware min/max so that the compiler vectorises loops over it: k is rounded by
+/// adding 1.5·2^23, whose float bits then hold k as an integer, and 2^k is built from those bits.
 #[inline(always)]
 fn exp_f32_nonpositive(x: f32) -> f32 {
     const SHIFT: f32 = 12_582_912.0;
     let x = if x < -87.0 { -87.0 } else { x };
-    let t = x * std::f32::consts::LOG2_E + SHIFT;
+    let t = x.mul_add(std::f32::consts::LOG2_E, SHIFT);
     let k = t - SHIFT;
-    let r = x - k * 0.693_145_75 - k * 1.428_606_8e-6;
-    let p = 1.0
-        + r * (1.0 + r * (0.5 + r * (0.166_666_67 + r * (0.041_666_668 + r * (0.008_333_334 + r * 0.001_388_889)))));
+    let r = (-k).mul_add(1.428_606_8e-6, (-k).mul_add(0.693_145_75, x));
+    let mut p = 0.001_388_889f32;
+    for c in [0.008_333_334, 0.041_666_668, 0.166_666_67, 0.5, 1.0, 1.0] {
+        p = p.mul_add(r, c);
+    }
     let exponent = t.to_bits().wrapping_sub(SHIFT.to_bits()).wrapping_add(127) << 23;
     f32::from_bits(exponent) * p
 }

@@ -34,12 +34,12 @@ fn store(values: &mut [f32], start: usize, v: f32x8) {
 pub(crate) fn exp_nonpositive(x: f32x8) -> f32x8 {
     const SHIFT: f32 = 12_582_912.0;
     let x = x.fast_max(f32x8::splat(-87.0));
-    let t = x * f32x8::splat(std::f32::consts::LOG2_E) + f32x8::splat(SHIFT);
+    let t = x.mul_add(f32x8::splat(std::f32::consts::LOG2_E), f32x8::splat(SHIFT));
     let k = t - f32x8::splat(SHIFT);
-    let r = x - k * f32x8::splat(0.693_145_75) - k * f32x8::splat(1.428_606_8e-6);
+    let r = k.mul_neg_add(f32x8::splat(1.428_606_8e-6), k.mul_neg_add(f32x8::splat(0.693_145_75), x));
     let mut p = f32x8::splat(0.001_388_889);
     for c in [0.008_333_334, 0.041_666_668, 0.166_666_67, 0.5, 1.0, 1.0] {
-        p = p * r + f32x8::splat(c);
+        p = p.mul_add(r, f32x8::splat(c));
     }
     let bits: i32x8 = bytemuck::cast(t);
     let exponent = (bits - i32x8::splat(SHIFT.to_bits() as i32) + i32x8::splat(127)) << 23u32;
