@@ -217,6 +217,29 @@ impl UndistortMap {
         Image::from_vec(self.width, self.height, 3, out).unwrap_or_else(|_| image.clone())
     }
 
+    /// Bilinear resampling of a single-channel f32 image of the map's size (row-major, `width × height` values)
+    /// with the weights [`Self::remap_colour`] uses, unquantised; pixels whose source lies outside become 0. Values
+    /// of another count are returned unchanged. A tracker that needs only intensity undistorts one channel instead
+    /// of three.
+    pub fn remap_intensity(&self, values: &[f32]) -> Vec<f32> {
+        let width = self.width as usize;
+        if values.len() != width * self.height as usize {
+            return values.to_vec();
+        }
+        let mut out = vec![0f32; values.len()];
+        out.par_chunks_mut(width).zip(self.bilinear.par_chunks(width)).for_each(|(out_row, map_row)| {
+            for (dst, &(i, wt)) in out_row.iter_mut().zip(map_row) {
+                if i == OUTSIDE {
+                    continue;
+                }
+                let i = i as usize;
+                let taps = [values[i], values[i + 1], values[i + width], values[i + width + 1]];
+                *dst = taps.iter().zip(wt).map(|(&v, w)| v * w as f32).sum::<f32>() * (1.0 / 256.0);
+            }
+        });
+        out
+    }
+
     /// Nearest-neighbour resampling of a raw depth image of the map's size; pixels whose source lies outside become
     /// 0 (no depth). An image of another size is returned unchanged.
     pub fn remap_depth(&self, depth: &Image<u16>) -> Image<u16> {
@@ -287,6 +310,15 @@ mod tests {
         }
         let depth = map.remap_depth(&Image::filled(640, 480, 1, 5000u16));
         assert!(depth.data().iter().all(|&d| d == 0 || d == 5000));
+        // One channel in f32 samples as the colour does, without the rounding to bytes.
+        let grey: Vec<u8> = (0..640 * 480).map(|i: usize| ((i * 7919) % 251) as u8).collect();
+        let rgb: Vec<u8> = grey.iter().flat_map(|&g| [g, g, g]).collect();
+        let colour = map.remap_colour(&Image::from_vec(640, 480, 3, rgb).unwrap());
+        let intensity = map.remap_intensity(&grey.iter().map(|&g| g as f32).collect::<Vec<_>>());
+        for ((c, v), b) in colour.data().chunks(3).zip(&intensity).zip(&map.bilinear) {
+            assert!((c[0] as f32 - v).abs() <= 0.5 + 1e-3, "colour {} vs intensity {v}", c[0]);
+            assert!(b.0 != OUTSIDE || *v == 0.0);
+        }
     }
 
     #[test]

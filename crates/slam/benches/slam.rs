@@ -252,7 +252,7 @@ fn stages() {
     use matfusion_slam::icp::{align, IcpConfig};
     use matfusion_slam::keyframe::lift_features;
     use matfusion_slam::matching::{match_mutual, MatchConfig};
-    use matfusion_slam::pyramid::{FramePyramid, PyramidConfig};
+    use matfusion_slam::pyramid::{intensity_of, FramePyramid, PyramidConfig};
     use matfusion_slam::ransac::{ransac_rigid, RansacConfig};
 
     let dir = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../../shared/data/tum_fr1_rpy_head");
@@ -281,7 +281,9 @@ fn stages() {
             let pyramids: Vec<_> = undistorted.iter().map(|f| FramePyramid::new(f, &pyramid_config)).collect();
             let features: Vec<_> = undistorted
                 .iter()
-                .map(|f| orb.extract(&grey_of(&f.colour), f.colour.width(), f.colour.height()).expect("orb"))
+                .map(|f| {
+                    orb.extract(&grey_of(&intensity_of(&f.colour)), f.colour.width(), f.colour.height()).expect("orb")
+                })
                 .collect();
             let points: Vec<_> =
                 undistorted.iter().zip(&features).map(|(f, k)| lift_features(k, f, &camera, &pyramid_config)).collect();
@@ -293,7 +295,9 @@ fn stages() {
                 times[1] = median_ms(7, || map.remap_depth(&f.depth.raw));
                 times[2] = median_ms(7, || FramePyramid::new(&undistorted[i + 1], &pyramid_config));
                 let u = &undistorted[i + 1];
-                times[3] = median_ms(7, || orb.extract(&grey_of(&u.colour), u.colour.width(), u.colour.height()));
+                times[3] = median_ms(7, || {
+                    orb.extract(&grey_of(&intensity_of(&u.colour)), u.colour.width(), u.colour.height())
+                });
                 let matches = match_mutual(&features[i], &features[i + 1], &MatchConfig::default());
                 times[4] = median_ms(7, || match_mutual(&features[i], &features[i + 1], &MatchConfig::default()));
                 let (source, target): (Vec<_>, Vec<_>) =

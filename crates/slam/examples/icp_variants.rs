@@ -7,7 +7,7 @@ use matfusion_slam::features::{grey_of, FeatureExtractor, OrbConfig, OrbExtracto
 use matfusion_slam::icp::{align, IcpConfig};
 use matfusion_slam::keyframe::lift_features;
 use matfusion_slam::matching::{match_mutual, MatchConfig};
-use matfusion_slam::pyramid::{FramePyramid, PyramidConfig};
+use matfusion_slam::pyramid::{intensity_of, FramePyramid, PyramidConfig};
 use matfusion_slam::ransac::{ransac_rigid, RansacConfig};
 fn main() {
     let args: Vec<String> = std::env::args().collect();
@@ -26,7 +26,7 @@ fn main() {
             camera: cam,
             ..f
         };
-        let feats = orb.extract(&grey_of(&f.colour), f.colour.width(), f.colour.height()).unwrap();
+        let feats = orb.extract(&grey_of(&intensity_of(&f.colour)), f.colour.width(), f.colour.height()).unwrap();
         let pts = lift_features(&feats, &f, &cam, &pc);
         let pyr = FramePyramid::new(&f, &pc);
         (f, feats, pts, pyr)

@@ -2,7 +2,6 @@
 
 use kornia_image::{Image as KorniaImage, ImageSize};
 use kornia_imgproc::features::OrbDetector;
-use matfusion_core::RgbImage;
 use serde::{Deserialize, Serialize};
 
 use crate::error::SlamError;
@@ -116,11 +115,8 @@ impl FeatureExtractor for OrbExtractor {
     }
 }
 
-/// Luma (ITU-R BT.601 weights, integer arithmetic) of an RGB image.
-pub fn grey_of(colour: &RgbImage) -> Vec<u8> {
-    colour
-        .data()
-        .chunks_exact(3)
-        .map(|p| ((p[0] as u32 * 77 + p[1] as u32 * 150 + p[2] as u32 * 29) >> 8) as u8)
-        .collect()
+/// The 8-bit grey image features are found in: an intensity image in `[0, 1]`
+/// ([`crate::pyramid::intensity_of`] the colour, the tracker's undistorted intensity) rounded to bytes.
+pub fn grey_of(intensity: &[f32]) -> Vec<u8> {
+    intensity.iter().map(|&v| (v * 255.0 + 0.5) as u8).collect()
 }

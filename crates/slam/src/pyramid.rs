@@ -1,7 +1,7 @@
 //! Image pyramids of an RGB-D frame for dense alignment: per level the back-projected points, their normals
 //! (from the depth image's neighbours) and the intensity with its gradient.
 
-use matfusion_core::{PinholeCamera, RgbdFrame};
+use matfusion_core::{DepthImage, PinholeCamera, RgbImage, RgbdFrame};
 use nalgebra::Vector3;
 use rayon::prelude::*;
 
@@ -129,47 +129,45 @@ fn block_depth(block: [f32; 4], edge_depth_ratio: f32) -> f32 {
     }
 }
 
-#[inline]
-fn grey(p: &[u8]) -> f32 {
-    (0.299 * p[0] as f32 + 0.587 * p[1] as f32 + 0.114 * p[2] as f32) / 255.0
+/// Intensity in `[0, 1]` of every pixel of an RGB image (Rec. 601 luma).
+pub fn intensity_of(colour: &RgbImage) -> Vec<f32> {
+    let width = colour.width() as usize;
+    let mut intensity = vec![0f32; width * colour.height() as usize];
+    intensity.par_chunks_mut(width.max(1)).zip(colour.data().par_chunks(3 * width.max(1))).for_each(|(out, rgb)| {
+        for (v, p) in out.iter_mut().zip(rgb.chunks_exact(3)) {
+            *v = (0.299 * p[0] as f32 + 0.587 * p[1] as f32 + 0.114 * p[2] as f32) / 255.0;
+        }
+    });
+    intensity
 }
 
 impl Raster {
-    fn of_frame(frame: &RgbdFrame, config: &PyramidConfig) -> Self {
-        let (width, height) = (frame.depth.width() as usize, frame.depth.height() as usize);
-        let (raw, colour) = (frame.depth.raw.data(), frame.colour.data());
-        let mut depth = vec![0.0; width * height];
-        let mut intensity = vec![0.0; width * height];
-        depth.par_chunks_mut(width).zip(intensity.par_chunks_mut(width)).enumerate().for_each(|(y, (drow, irow))| {
-            let (raw, colour) = (&raw[y * width..(y + 1) * width], &colour[3 * y * width..3 * (y + 1) * width]);
-            for x in 0..width {
-                drow[x] = metres(raw[x], frame.depth.scale, config);
-                irow[x] = grey(&colour[3 * x..3 * x + 3]);
-            }
-        });
-        Raster { width, height, depth, intensity }
+    fn of_depth(depth: &DepthImage, intensity: &[f32], config: &PyramidConfig) -> Self {
+        let width = depth.width() as usize;
+        let depth: Vec<f32> = depth.raw.data().par_iter().map(|&raw| metres(raw, depth.scale, config)).collect();
+        Raster { width, height: depth.len() / width.max(1), depth, intensity: intensity.to_vec() }
     }
 
     /// [`Self::of_frame`] followed by [`Self::downsampled`] in one pass (the full-resolution raster is not needed
     /// when the finest level is coarser, and building it cost as much as the rest of the pyramid).
-    fn of_frame_halved(frame: &RgbdFrame, config: &PyramidConfig) -> Self {
-        let full = frame.depth.width() as usize;
-        let (width, height) = (full / 2, frame.depth.height() as usize / 2);
-        let (raw, colour, scale) = (frame.depth.raw.data(), frame.colour.data(), frame.depth.scale);
+    fn of_depth_halved(depth: &DepthImage, intensity: &[f32], config: &PyramidConfig) -> Self {
+        let full = depth.width() as usize;
+        let (width, height) = (full / 2, depth.height() as usize / 2);
+        let (raw, scale) = (depth.raw.data(), depth.scale);
         let mut depth = vec![0.0; width * height];
-        let mut intensity = vec![0.0; width * height];
-        depth.par_chunks_mut(width).zip(intensity.par_chunks_mut(width)).enumerate().for_each(|(y, (drow, irow))| {
+        let mut halved = vec![0.0; width * height];
+        depth.par_chunks_mut(width).zip(halved.par_chunks_mut(width)).enumerate().for_each(|(y, (drow, irow))| {
             let (top, bottom) = (&raw[2 * y * full..][..full], &raw[(2 * y + 1) * full..][..full]);
-            let (ctop, cbottom) = (&colour[6 * y * full..][..3 * full], &colour[3 * (2 * y + 1) * full..][..3 * full]);
+            let (itop, ibottom) = (&intensity[2 * y * full..][..full], &intensity[(2 * y + 1) * full..][..full]);
             let depth_pairs = top.chunks_exact(2).zip(bottom.chunks_exact(2));
-            let colour_pairs = ctop.chunks_exact(6).zip(cbottom.chunks_exact(6));
-            for ((z, i), ((t, b), (ct, cb))) in drow.iter_mut().zip(irow).zip(depth_pairs.zip(colour_pairs)) {
+            let intensity_pairs = itop.chunks_exact(2).zip(ibottom.chunks_exact(2));
+            for ((z, i), ((t, b), (it, ib))) in drow.iter_mut().zip(irow).zip(depth_pairs.zip(intensity_pairs)) {
                 let m = |r: u16| metres(r, scale, config);
                 *z = block_depth([m(t[0]), m(t[1]), m(b[0]), m(b[1])], config.edge_depth_ratio);
-                *i = (grey(&ct[..3]) + grey(&ct[3..]) + grey(&cb[..3]) + grey(&cb[3..])) * 0.25;
+                *i = (it[0] + it[1] + ib[0] + ib[1]) * 0.25;
             }
         });
-        Raster { width, height, depth, intensity }
+        Raster { width, height, depth, intensity: halved }
     }
 
     /// Halves the resolution: intensity by 2×2 mean, depth by [`block_depth`].
@@ -281,9 +279,20 @@ fn metres(raw: u16, scale: f32, config: &PyramidConfig) -> f32 {
 impl FramePyramid {
     /// Builds the pyramid of a frame (colour and depth must have the camera's size; the caller checks).
     pub fn new(frame: &RgbdFrame, config: &PyramidConfig) -> Self {
+        Self::from_intensity(&frame.depth, &intensity_of(&frame.colour), &frame.camera, config)
+    }
+
+    /// Builds the pyramid of a depth image and its intensity ([`intensity_of`] the colour; `depth`'s size, which
+    /// must be the camera's; the caller checks).
+    pub fn from_intensity(
+        depth: &DepthImage,
+        intensity: &[f32],
+        camera: &PinholeCamera,
+        config: &PyramidConfig,
+    ) -> Self {
         let mut raster = match config.finest_level {
-            0 => Raster::of_frame(frame, config),
-            _ => Raster::of_frame_halved(frame, config),
+            0 => Raster::of_depth(depth, intensity, config),
+            _ => Raster::of_depth_halved(depth, intensity, config),
         };
         for _ in 1..config.finest_level {
             raster = raster.downsampled(config.edge_depth_ratio);
@@ -294,7 +303,7 @@ impl FramePyramid {
             // The next level (half the size, rounded down) keeps at least 8 rows and columns for normals and gradients.
             let more = level < last && raster.width / 2 >= config.min_level_width.max(8) && raster.height / 2 >= 8;
             let next = more.then(|| raster.downsampled(config.edge_depth_ratio));
-            levels.push(raster.into_level(LevelCamera::of(&frame.camera, level), config.edge_depth_ratio));
+            levels.push(raster.into_level(LevelCamera::of(camera, level), config.edge_depth_ratio));
             match next {
                 Some(n) => raster = n,
                 None => break,
@@ -335,8 +344,9 @@ mod tests {
     #[test]
     fn the_one_pass_half_resolution_raster_equals_full_resolution_then_halved() {
         let (frame, config) = (frame(48, 36), PyramidConfig::default());
-        let two_pass = Raster::of_frame(&frame, &config).downsampled(config.edge_depth_ratio);
-        let one_pass = Raster::of_frame_halved(&frame, &config);
+        let intensity = intensity_of(&frame.colour);
+        let two_pass = Raster::of_depth(&frame.depth, &intensity, &config).downsampled(config.edge_depth_ratio);
+        let one_pass = Raster::of_depth_halved(&frame.depth, &intensity, &config);
         assert_eq!((one_pass.width, one_pass.height), (24, 18));
         assert_eq!(one_pass.depth, two_pass.depth);
         assert_eq!(one_pass.intensity, two_pass.intensity);

@@ -17,7 +17,7 @@ use crate::keyframe::{lift_features, Keyframe, KeyframeConfig, PyramidCache};
 use crate::matching::{match_by_projection, match_mutual, MatchConfig};
 use crate::place::{PlaceConfig, Vocabulary};
 use crate::pose_graph::{adjoint, Edge, PoseGraph, PoseGraphConfig, Summary};
-use crate::pyramid::{FramePyramid, PyramidConfig};
+use crate::pyramid::{intensity_of, FramePyramid, PyramidConfig};
 use crate::ransac::{ransac_rigid, RansacConfig, RansacFit};
 
 /// Loop-closure settings.
@@ -301,6 +301,9 @@ fn motion_of(step: &Pose) -> f64 {
 
 /// Frame data prepared for tracking.
 struct Prepared {
+    /// The frame with undistorted depth and camera; when the tracker undistorts, its colour is undistorted only
+    /// once it becomes a keyframe ([`Slam::add_keyframe`]): tracking uses the intensity, undistorted on its own (one
+    /// channel instead of three), and only keyframes' colour goes on to the segmenter and the map.
     frame: Arc<RgbdFrame>,
     pyramid: Arc<FramePyramid>,
     features: Features,
@@ -452,22 +455,20 @@ impl Slam {
     }
 
     fn prepare(&self, frame: RgbdFrame) -> Result<Prepared, SlamError> {
-        let frame = match &self.undistort {
+        let intensity = intensity_of(&frame.colour);
+        let (intensity, frame) = match &self.undistort {
             Some(map) => {
-                let (colour, raw) =
-                    rayon::join(|| map.remap_colour(&frame.colour), || map.remap_depth(&frame.depth.raw));
-                RgbdFrame {
-                    colour,
-                    depth: DepthImage { raw, scale: frame.depth.scale },
-                    camera: frame.camera.undistorted(),
-                    ..frame
-                }
+                let (intensity, raw) =
+                    rayon::join(|| map.remap_intensity(&intensity), || map.remap_depth(&frame.depth.raw));
+                let depth = DepthImage { raw, scale: frame.depth.scale };
+                (intensity, RgbdFrame { depth, camera: frame.camera.undistorted(), ..frame })
             }
-            None => RgbdFrame { camera: frame.camera.undistorted(), ..frame },
+            None => (intensity, RgbdFrame { camera: frame.camera.undistorted(), ..frame }),
         };
+        let (w, h) = (frame.colour.width(), frame.colour.height());
         let (pyramid, features) = rayon::join(
-            || FramePyramid::new(&frame, &self.config.pyramid),
-            || self.extractor.extract(&grey_of(&frame.colour), frame.colour.width(), frame.colour.height()),
+            || FramePyramid::from_intensity(&frame.depth, &intensity, &frame.camera, &self.config.pyramid),
+            || self.extractor.extract(&grey_of(&intensity), w, h),
         );
         let features = features?;
         let points = lift_features(&features, &frame, &self.tracking_camera(), &self.config.pyramid);
@@ -652,6 +653,14 @@ impl Slam {
 
     fn add_keyframe(&mut self, prepared: Prepared, world_from_camera: Pose, motion: f64) -> usize {
         let Prepared { frame, pyramid, features, points } = prepared;
+        let frame = match &self.undistort {
+            Some(map) => {
+                let mut frame = Arc::unwrap_or_clone(frame);
+                frame.colour = map.remap_colour(&frame.colour);
+                Arc::new(frame)
+            }
+            None => frame,
+        };
         let id = self.graph.add_node(world_from_camera);
         let bow = self.vocabulary.as_ref().map(|v| v.transform(&features.descriptors));
         self.keyframes.push(Keyframe { id, frame, features, points, bow, motion });

@@ -3,7 +3,7 @@
 use matfusion_slam::features::{grey_of, FeatureExtractor, OrbConfig, OrbExtractor};
 use matfusion_slam::keyframe::lift_features;
 use matfusion_slam::place::{PlaceConfig, Vocabulary};
-use matfusion_slam::pyramid::PyramidConfig;
+use matfusion_slam::pyramid::{intensity_of, PyramidConfig};
 use matfusion_synth::{PathKind, Preset, Sequence, SynthConfig, TextureLibrary, TextureSearch};
 
 #[test]
@@ -16,8 +16,10 @@ fn the_same_place_scores_above_another_place_and_keypoints_lift_to_the_truth() {
     let orb = OrbExtractor::new(&OrbConfig::default());
     let indices = [0, 4, 60, 100, 140, 180, 236];
     let frames: Vec<_> = indices.iter().map(|&i| sequence.rgbd_frame(i).unwrap()).collect();
-    let features: Vec<_> =
-        frames.iter().map(|f| orb.extract(&grey_of(&f.colour), f.colour.width(), f.colour.height()).unwrap()).collect();
+    let features: Vec<_> = frames
+        .iter()
+        .map(|f| orb.extract(&grey_of(&intensity_of(&f.colour)), f.colour.width(), f.colour.height()).unwrap())
+        .collect();
     assert!(features.iter().all(|f| f.len() > 300), "{:?}", features.iter().map(|f| f.len()).collect::<Vec<_>>());
 
     let documents: Vec<_> = features.iter().map(|f| f.descriptors.clone()).collect();
