@@ -191,27 +191,38 @@ impl UndistortMap {
         (width, height) == (self.width, self.height)
     }
 
+    /// Calls `sample(destination pixel's channels, top-left source pixel, bilinear weights)` for every destination
+    /// pixel whose source lies inside, rows in parallel (a tracker undistorts every frame before anything else can
+    /// start on it). `out` holds `channels` values per pixel of the map's size.
+    fn for_each_inside<T: Send>(
+        &self,
+        out: &mut [T],
+        channels: usize,
+        sample: impl Fn(&mut [T], usize, [u16; 4]) + Sync,
+    ) {
+        let width = self.width as usize;
+        out.par_chunks_mut(channels * width).zip(self.bilinear.par_chunks(width)).for_each(|(out_row, map_row)| {
+            for (dst, &(i, wt)) in out_row.chunks_exact_mut(channels).zip(map_row) {
+                if i != OUTSIDE {
+                    sample(dst, i as usize, wt);
+                }
+            }
+        });
+    }
+
     /// Bilinear resampling of an RGB image of the map's size; pixels whose source lies outside become black.
     /// An image of another size is returned unchanged.
     pub fn remap_colour(&self, image: &RgbImage) -> RgbImage {
         if !self.check_size(image.width(), image.height()) || image.channels() != 3 {
             return image.clone();
         }
-        let src = image.data();
-        let row = 3 * self.width as usize;
+        let (src, row) = (image.data(), 3 * self.width as usize);
         let mut out = vec![0u8; src.len()];
-        // Rows in parallel: a tracker undistorts every frame before anything else can start on it.
-        out.par_chunks_mut(row).zip(self.bilinear.par_chunks(self.width as usize)).for_each(|(out_row, map_row)| {
-            for (dst, &(i, wt)) in out_row.chunks_exact_mut(3).zip(map_row) {
-                if i == OUTSIDE {
-                    continue;
-                }
-                let base = 3 * i as usize;
-                let taps = [base, base + 3, base + row, base + row + 3];
-                for (c, value) in dst.iter_mut().enumerate() {
-                    let sum: u32 = taps.iter().zip(wt).map(|(&t, w)| src[t + c] as u32 * w as u32).sum();
-                    *value = ((sum + 128) >> 8) as u8;
-                }
+        self.for_each_inside(&mut out, 3, |dst, i, wt| {
+            let taps = [3 * i, 3 * i + 3, 3 * i + row, 3 * i + row + 3];
+            for (c, value) in dst.iter_mut().enumerate() {
+                let sum: u32 = taps.iter().zip(wt).map(|(&t, w)| src[t + c] as u32 * w as u32).sum();
+                *value = ((sum + 128) >> 8) as u8;
             }
         });
         Image::from_vec(self.width, self.height, 3, out).unwrap_or_else(|_| image.clone())
@@ -227,15 +238,9 @@ impl UndistortMap {
             return values.to_vec();
         }
         let mut out = vec![0f32; values.len()];
-        out.par_chunks_mut(width).zip(self.bilinear.par_chunks(width)).for_each(|(out_row, map_row)| {
-            for (dst, &(i, wt)) in out_row.iter_mut().zip(map_row) {
-                if i == OUTSIDE {
-                    continue;
-                }
-                let i = i as usize;
-                let taps = [values[i], values[i + 1], values[i + width], values[i + width + 1]];
-                *dst = taps.iter().zip(wt).map(|(&v, w)| v * w as f32).sum::<f32>() * (1.0 / 256.0);
-            }
+        self.for_each_inside(&mut out, 1, |dst, i, wt| {
+            let taps = [values[i], values[i + 1], values[i + width], values[i + width + 1]];
+            dst[0] = taps.iter().zip(wt).map(|(&v, w)| v * w as f32).sum::<f32>() * (1.0 / 256.0);
         });
         out
     }

@@ -2,6 +2,7 @@
 
 use kornia_image::{Image as KorniaImage, ImageSize};
 use kornia_imgproc::features::OrbDetector;
+use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use crate::error::SlamError;
@@ -118,5 +119,6 @@ impl FeatureExtractor for OrbExtractor {
 /// The 8-bit grey image features are found in: an intensity image in `[0, 1]`
 /// ([`crate::pyramid::intensity_of`] the colour, the tracker's undistorted intensity) rounded to bytes.
 pub fn grey_of(intensity: &[f32]) -> Vec<u8> {
-    intensity.iter().map(|&v| (v * 255.0 + 0.5) as u8).collect()
+    // In parallel: it is on the path of the feature extraction, the longer branch of a frame's preparation.
+    intensity.par_iter().map(|&v| (v * 255.0 + 0.5) as u8).collect()
 }

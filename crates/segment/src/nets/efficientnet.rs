@@ -6,6 +6,7 @@ use burn::module::Module;
 use burn::nn::conv::Conv2d;
 use burn::tensor::{Device, Tensor};
 
+use super::cpu_depthwise::depthwise_relu6;
 use super::layers::{conv_same, relu6};
 
 /// One stage of the network: (repeats, kernel, first stride, expansion, output channels), Table 1 of the paper.
@@ -59,7 +60,7 @@ impl MbConv {
             Some(expand) => relu6(expand.forward(x.clone())),
             None => x.clone(),
         };
-        let h = self.project.forward(relu6(self.depthwise.forward(h)));
+        let h = self.project.forward(depthwise_relu6(&self.depthwise, h));
         if self.residual {
             h + x
         } else {

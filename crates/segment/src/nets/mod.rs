@@ -2,6 +2,7 @@
 //! with a slim fc6 (3×3 dilated, 1024 channels), and an FCN-8s-style network on EfficientNet-Lite0 for CPU real time.
 
 pub mod cpu_conv;
+pub mod cpu_depthwise;
 pub mod cpu_pool;
 pub mod cpu_resize;
 pub mod cpu_upsample;
