@@ -4,9 +4,9 @@
 //! burn runs a depthwise convolution as a grouped convolution: one im2col and one matrix product of a single row
 //! per channel, after converting the input to NHWC. At 320×240 the light network's 16 depthwise layers took about
 //! 48 ms there, more than all its 1×1 convolutions together (about 30 ms), for a few percent of its arithmetic.
-//! Here each channel plane is filtered on its own: an output row starts as the bias and each of the k² taps adds its
-//! weight times a (strided) input row, while the row is in cache; the ReLU6 runs on the row before it is left.
-//! Everything else (autodiff, other backends, dilation, non-square kernels) goes through burn's convolution.
+//! Here each channel plane is filtered on its own (see [`Depthwise::plane`]): every tap is one multiply-add run
+//! over a block of output rows that stays in cache, and the ReLU6 runs as the block is written out. Everything else
+//! (autodiff, other backends, dilation, non-square kernels, empty inputs) goes through burn's convolution.
 
 use burn::backend::flex::FlexTensor;
 use burn::backend::tensor::FloatTensor;
@@ -28,6 +28,9 @@ pub fn depthwise_relu6(conv: &Conv2d, x: Tensor<4>) -> Tensor<4> {
         return relu6(conv.forward(x));
     };
     let stride = conv.stride[0];
+    if stride == 0 || conv.stride != [stride, stride] {
+        return relu6(conv.forward(x));
+    }
     let padding = match conv.padding {
         PaddingConfig2d::Same => {
             let (top, bottom) = same_padding(kh, stride, height);
@@ -41,8 +44,8 @@ pub fn depthwise_relu6(conv: &Conv2d, x: Tensor<4>) -> Tensor<4> {
         && out_channels == channels
         && per_group == 1
         && kh == kw
-        && conv.stride == [stride, stride]
-        && stride > 0
+        && height > 0
+        && width > 0
         && conv.dilation == [1, 1]
         && [x.dtype(), weight.dtype(), bias.val().dtype()].iter().all(|d| *d == DType::F32);
     if !fits {
@@ -133,8 +136,9 @@ impl Depthwise {
     /// One output plane. The zero-padded input is split into its s² phases (padded row mod s, column mod s; one
     /// phase, the padded plane itself, at stride 1), in which the tap (ky, kx) of output (oy, ox) is value
     /// (oy + ky/s, ox + kx/s) of phase (ky mod s, kx mod s). With the output laid out at the phases' row length,
-    /// each tap is then one contiguous multiply-add over the whole plane, instead of k² short runs per output row
-    /// (the deep layers' planes are 10 or 20 pixels wide). `scratch` holds the phases and that output.
+    /// each tap is then one contiguous multiply-add over a block of output rows (the whole plane for the deep
+    /// layers, whose planes are 10 or 20 pixels wide), instead of k² short runs per output row, which spent their
+    /// time in loop overhead there. `scratch` holds the phases and that output.
     fn plane(&self, input: &[f32], weights: &[f32], bias: f32, out: &mut [f32], scratch: &mut Vec<f32>) {
         let DepthwiseGeometry { kernel: k, stride: s, padding: [top, bottom, left, right] } = self.geometry;
         let [oh, ow] = self.output_hw().unwrap_or([0, 0]);
@@ -188,7 +192,10 @@ impl HostOperation for Depthwise {
 
     fn fits(&self, x: &[f32], weight: &[f32], bias: &[f32]) -> bool {
         let k = self.geometry.kernel;
-        x.len() == self.batch * self.channels * self.height * self.width
+        // A plane without pixels would have no rows to split (burn's convolution takes it).
+        self.height > 0
+            && self.width > 0
+            && x.len() == self.batch * self.channels * self.height * self.width
             && weight.len() == self.channels * k * k
             && bias.len() == self.channels
     }
