@@ -1,13 +1,18 @@
 //! Material fusion of a labelled keyframe: its pixels are back-projected into a semantic point cloud (the seed's
 //! intermediate product), the points are grouped by the voxel they fall in, and each voxel receives one Bayesian
 //! factor per keyframe from the mean probabilities of its points.
+//!
+//! Fusion does not materialise the cloud: each back-projected point becomes one 64-bit key (block, voxel,
+//! probability row) on the fly, and the keys are grouped by block with a counting pass. [`SemanticCloud`] gives
+//! the same points as a value, for export and inspection (a test checks that fusion equals its points grouped by
+//! voxel).
 
-use nalgebra::{Point3, Vector3};
+use nalgebra::{Point2, Point3, Vector3};
 use rayon::prelude::*;
 
-use matfusion_core::{ClassProbabilities, Error, Result};
+use matfusion_core::{ClassProbabilities, Error, PinholeCamera, Result};
 
-use crate::config::FusionConfig;
+use crate::config::MapConfig;
 use crate::grid::{split_voxel, BlockCoord, VoxelGrid, BLOCK_VOXELS};
 use crate::integrate::DepthView;
 use crate::semantics::{contribution_into, BlockSemantics};
@@ -39,6 +44,114 @@ const _: () = assert!(BLOCK_VOXELS <= 1 << VOXEL_BITS && ROW_BITS + VOXEL_BITS =
 /// Probability images of more pixels than this cannot be keyed.
 const MAX_PROBABILITY_PIXELS: usize = 1 << ROW_BITS;
 
+/// Fixed-point unit of [`CompactProbabilities`].
+const PROBABILITY_ONE: f32 = 65535.0;
+
+/// Class probabilities in 16-bit fixed point (resolution 1/65535), pixel-major: a map keeps these per labelled
+/// keyframe instead of its point cloud (23 f32 per point: 28 MB per 640×480 keyframe), and fusion sums a voxel's
+/// rows in integers, so adding and removing a keyframe apply exactly the same factors.
+#[derive(Debug, Clone, PartialEq)]
+pub struct CompactProbabilities {
+    width: u32,
+    height: u32,
+    classes: usize,
+    rows: Vec<u16>,
+}
+
+impl CompactProbabilities {
+    /// Quantises `p`.
+    pub fn new(p: &ClassProbabilities) -> Self {
+        let planar: Vec<u16> = p.data().par_iter().map(|&v| (v * PROBABILITY_ONE).round() as u16).collect();
+        let rows = matfusion_crf::planar_to_interleaved(&planar, p.classes());
+        CompactProbabilities { width: p.width(), height: p.height(), classes: p.classes(), rows }
+    }
+
+    /// Number of classes.
+    pub fn classes(&self) -> usize {
+        self.classes
+    }
+
+    /// The probabilities back as f32 (the same values every time).
+    pub fn expand(&self) -> Result<ClassProbabilities> {
+        let planar = matfusion_crf::interleaved_to_planar(&self.rows, self.classes);
+        let data = planar.iter().map(|&q| q as f32 / PROBABILITY_ONE).collect();
+        ClassProbabilities::new(self.width, self.height, self.classes, data)
+    }
+
+    /// The fixed-point row of probability pixel `row` (`y × width + x`).
+    fn row(&self, row: usize) -> &[u16] {
+        &self.rows[row * self.classes..(row + 1) * self.classes]
+    }
+}
+
+/// Back-projection of every `stride`-th pixel of a view with depth inside `(min_depth, max_depth)`, with the
+/// probability pixel covering it: per-column and per-row tables, so a point costs two multiplies (the map's views
+/// are undistorted, so the ray of pixel (x, y) is ((x − cx) / fx, (y − cy) / fy)).
+struct BackProjection<'a> {
+    view: &'a DepthView<'a>,
+    ray_x: Vec<f64>,
+    ray_y: Vec<f64>,
+    /// Probability column of each image column and probability row of each image row.
+    probability_x: Vec<u32>,
+    probability_y: Vec<u32>,
+    probability_width: usize,
+    min_depth: f32,
+    max_depth: f32,
+    stride: usize,
+}
+
+impl<'a> BackProjection<'a> {
+    fn new(
+        view: &'a DepthView<'a>,
+        probability_size: (u32, u32),
+        min_depth: f32,
+        max_depth: f32,
+        stride: u32,
+    ) -> Result<Self> {
+        let (pw, ph) = probability_size;
+        if pw as usize * ph as usize > MAX_PROBABILITY_PIXELS || pw == 0 || ph == 0 {
+            return Err(Error::Invalid(format!("probabilities of {pw}×{ph} pixels: 1 to 2^23 pixels are fused")));
+        }
+        let cam: &PinholeCamera = view.camera;
+        let (w, h) = (cam.width, cam.height);
+        // The same mapping as `ClassProbabilities::pixel_for`.
+        let cover = |i: u32, size: u32, of: u32| (((i as u64 * size as u64) / of.max(1) as u64) as u32).min(size - 1);
+        Ok(BackProjection {
+            view,
+            ray_x: (0..w).map(|x| cam.normalised_ray(&Point2::new(x as f64, 0.0)).x).collect(),
+            ray_y: (0..h).map(|y| cam.normalised_ray(&Point2::new(0.0, y as f64)).y).collect(),
+            probability_x: (0..w).map(|x| cover(x, pw, w)).collect(),
+            probability_y: (0..h).map(|y| cover(y, ph, h)).collect(),
+            probability_width: pw as usize,
+            min_depth,
+            max_depth,
+            stride: stride.max(1) as usize,
+        })
+    }
+
+    /// The sampled image rows.
+    fn rows(&self) -> impl IndexedParallelIterator<Item = usize> + '_ {
+        (0..self.ray_y.len()).into_par_iter().step_by(self.stride)
+    }
+
+    /// The points of image row `y`: (column, camera-frame point in metres, probability pixel).
+    fn row(&self, y: usize) -> impl Iterator<Item = (usize, [f32; 3], u32)> + '_ {
+        let w = self.ray_x.len();
+        let depth = &self.view.depth.raw.data()[y * w..(y + 1) * w];
+        let scale = self.view.depth.scale;
+        let probability_row = self.probability_y[y] as usize * self.probability_width;
+        (0..w).step_by(self.stride).filter_map(move |x| {
+            let d = depth[x] as f32 / scale;
+            if !(d > self.min_depth && d < self.max_depth) {
+                return None;
+            }
+            let d64 = d as f64;
+            let point = [(self.ray_x[x] * d64) as f32, (self.ray_y[y] * d64) as f32, d];
+            Some((x, point, (probability_row + self.probability_x[x] as usize) as u32))
+        })
+    }
+}
+
 impl SemanticCloud {
     /// Back-projects depth pixels of `view` (within `min_depth..max_depth`) with the class probabilities of the
     /// probability pixel covering each. Depth pixels are taken every `stride` pixels, chosen by the caller so that
@@ -52,31 +165,19 @@ impl SemanticCloud {
         max_depth: f32,
         stride: u32,
     ) -> Result<Self> {
-        let (w, h) = (view.camera.width, view.camera.height);
         let classes = probabilities.classes();
-        let (pw, ph) = (probabilities.width() as usize, probabilities.height() as usize);
-        if pw * ph > MAX_PROBABILITY_PIXELS {
-            return Err(Error::Invalid(format!("probabilities of {pw}×{ph} pixels: at most 2^23 pixels are fused")));
-        }
-        let cam = view.camera;
-        let stride = stride.max(1) as usize;
+        let size = (probabilities.width(), probabilities.height());
+        let projection = BackProjection::new(view, size, min_depth, max_depth, stride)?;
         // Image rows in parallel, concatenated in order.
-        let parts: Vec<SemanticCloud> = (0..h as usize)
-            .into_par_iter()
-            .step_by(stride)
+        let parts: Vec<SemanticCloud> = projection
+            .rows()
             .map(|y| {
                 let mut part = SemanticCloud { classes, ..Default::default() };
-                for x in (0..w as usize).step_by(stride) {
-                    let d = view.depth.raw.data()[y * w as usize + x] as f32 / view.depth.scale;
-                    if !(d > min_depth && d < max_depth) {
-                        continue;
-                    }
-                    let p = cam.unproject(&nalgebra::Point2::new(x as f64, y as f64), d as f64);
-                    part.points_camera.push([p.x as f32, p.y as f32, p.z as f32]);
+                for (x, point, row) in projection.row(y) {
+                    part.points_camera.push(point);
                     let c = view.colour.pixel(x as u32, y as u32);
                     part.colours.push([c[0], c[1], c[2]]);
-                    let (px, py) = probabilities.pixel_for(x as u32, y as u32, w, h);
-                    part.row_of_point.push((py as usize * pw + px as usize) as u32);
+                    part.row_of_point.push(row);
                 }
                 part
             })
@@ -124,116 +225,162 @@ pub struct FusionStats {
     pub outside: usize,
 }
 
-/// Adds (`sign` = 1) or removes (`sign` = −1) a keyframe's cloud, seen from `view.world_from_camera`.
-pub fn fuse(
+/// The depth-pixel stride of fusion: points at most a voxel apart at the far limit.
+pub(crate) fn fusion_stride(config: &MapConfig, camera: &PinholeCamera) -> u32 {
+    let f = camera.fx.min(camera.fy);
+    ((config.voxel_size as f64 * f / config.max_depth as f64).floor() as u32).max(1)
+}
+
+/// Image rows per parallel task of the key pass.
+const KEY_ROWS: usize = 8;
+
+/// Adds (`sign` = 1) or removes (`sign` = −1) the semantic cloud of `view` with `probabilities`: every voxel
+/// its points fall in (in allocated blocks) receives the factor of their mean distribution.
+pub(crate) fn fuse(
     grid: &mut VoxelGrid,
-    config: &FusionConfig,
-    voxel_size: f32,
-    cloud: &SemanticCloud,
+    config: &MapConfig,
     view: &DepthView,
+    probabilities: &CompactProbabilities,
     sign: f32,
 ) -> Result<FusionStats> {
-    let l = cloud.classes;
-    let rows = cloud.rows.len() / l.max(1);
-    if l == 0
-        || cloud.rows.len() != rows * l
-        || cloud.row_of_point.len() != cloud.len()
-        || rows > MAX_PROBABILITY_PIXELS
-    {
+    let l = probabilities.classes;
+    let size = (probabilities.width, probabilities.height);
+    if l == 0 || probabilities.rows.len() != size.0 as usize * size.1 as usize * l {
         return Err(Error::Invalid(format!(
-            "semantic cloud: {} points with {} row references and {} probabilities for {l} classes",
-            cloud.len(),
-            cloud.row_of_point.len(),
-            cloud.rows.len(),
+            "probabilities: {} values for {}×{} pixels of {l} classes",
+            probabilities.rows.len(),
+            size.0,
+            size.1
         )));
     }
-    if let Some(&bad) = cloud.row_of_point.iter().find(|&&r| r as usize >= rows) {
-        return Err(Error::Invalid(format!("semantic cloud: row {bad} of {rows}")));
-    }
+    let stride = fusion_stride(config, view.camera);
+    let projection = BackProjection::new(view, size, config.min_depth, config.max_depth, stride)?;
     let pose = view.world_from_camera.cast::<f32>();
-    // One sortable key per point: block index, voxel in the block, probability row (see `ROW_BITS`).
-    // Sorted, the points of a voxel are adjacent (one factor per voxel and keyframe) and the voxels of a block too
-    // (blocks are updated in parallel). Consecutive points mostly share a block: one hash lookup per block change.
+    let voxel_size = config.voxel_size;
+    // One key per point: block index (upper 32 bits), voxel in the block, probability row (see `ROW_BITS`).
+    // Consecutive points mostly share a block: one hash lookup per block change.
     let grid_ref = &*grid;
-    let chunk = 4096;
-    let keyed_parts: Vec<Vec<u64>> = cloud
-        .points_camera
-        .par_chunks(chunk)
-        .zip(cloud.row_of_point.par_chunks(chunk))
-        .map(|(points, point_rows)| {
-            let mut keys = Vec::with_capacity(points.len());
+    let sampled: Vec<usize> = projection.rows().collect();
+    let parts: Vec<(Vec<u64>, usize)> = sampled
+        .par_chunks(KEY_ROWS)
+        .map(|rows| {
+            let (mut keys, mut points) = (Vec::new(), 0);
             let mut cached: Option<(BlockCoord, Option<u32>)> = None;
-            for (p, &row) in points.iter().zip(point_rows) {
-                let q = pose * Point3::from(Vector3::from(*p));
-                let v = [
-                    (q.x / voxel_size).floor() as i32,
-                    (q.y / voxel_size).floor() as i32,
-                    (q.z / voxel_size).floor() as i32,
-                ];
-                let (b, i) = split_voxel(v);
-                let index = match cached {
-                    Some((cb, index)) if cb == b => index,
-                    _ => {
-                        let index = grid_ref.find(&b);
-                        cached = Some((b, index));
-                        index
+            for &y in rows {
+                for (_, p, row) in projection.row(y) {
+                    points += 1;
+                    let q = pose * Point3::from(Vector3::from(p));
+                    let v = [
+                        (q.x / voxel_size).floor() as i32,
+                        (q.y / voxel_size).floor() as i32,
+                        (q.z / voxel_size).floor() as i32,
+                    ];
+                    let (b, i) = split_voxel(v);
+                    let index = match cached {
+                        Some((cb, index)) if cb == b => index,
+                        _ => {
+                            let index = grid_ref.find(&b);
+                            cached = Some((b, index));
+                            index
+                        }
+                    };
+                    if let Some(index) = index {
+                        keys.push((index as u64) << 32 | (i as u64) << ROW_BITS | row as u64);
                     }
-                };
-                if let Some(index) = index {
-                    keys.push((index as u64) << 32 | (i as u64) << ROW_BITS | row as u64);
                 }
             }
-            keys
+            (keys, points)
         })
         .collect();
-    let mut keyed: Vec<u64> = keyed_parts.concat();
-    let outside = cloud.len() - keyed.len();
-    keyed.par_sort_unstable();
-    let block_of = |key: u64| (key >> 32) as u32;
-    let voxel_of = |key: u64| ((key >> ROW_BITS) & ((1 << VOXEL_BITS) - 1)) as usize;
-    // Ranges of `keyed` per block, for parallel updates of disjoint blocks.
-    let mut ranges: Vec<(u32, usize, usize)> = Vec::new();
-    for (n, &key) in keyed.iter().enumerate() {
-        match ranges.last_mut() {
-            Some(r) if r.0 == block_of(key) => r.2 = n + 1,
-            _ => ranges.push((block_of(key), n, n + 1)),
+    let points: usize = parts.iter().map(|p| p.1).sum();
+    let mut by_block = group_by_block(&parts, grid.len());
+    let keyed = by_block.keys.len();
+    // Each touched block with its keys (voxel and row), updated in parallel.
+    let (blocks, _) = grid.arena_mut();
+    let mut work: Vec<(&mut Box<crate::grid::Block>, &mut [u32])> = Vec::new();
+    let mut rest: &mut [u32] = &mut by_block.keys;
+    for (b, block) in blocks.iter_mut().enumerate() {
+        let count = (by_block.offsets[b + 1] - by_block.offsets[b]) as usize;
+        if count > 0 {
+            let (mine, later) = std::mem::take(&mut rest).split_at_mut(count);
+            work.push((block, mine));
+            rest = later;
         }
     }
-    let mut range_of = vec![usize::MAX; grid.len()];
-    ranges.iter().enumerate().for_each(|(r, &(b, _, _))| range_of[b as usize] = r);
-    let (blocks, _) = grid.arena_mut();
-    let storage = config.storage;
-    let voxels: usize = blocks
+    let rule = &config.fusion;
+    let storage = rule.storage;
+    let voxels: usize = work
         .par_iter_mut()
-        .enumerate()
-        .filter(|(b, _)| range_of[*b] != usize::MAX)
-        .map(|(b, block)| {
-            let (_, start, end) = ranges[range_of[b]];
+        .map(|(block, keys)| {
             let semantics = block.semantics.get_or_insert_with(|| Box::new(BlockSemantics::new(l, storage)));
-            let mut mean = vec![0.0f32; l];
-            let mut factor = vec![0.0f32; l];
+            let (mut sum, mut mean, mut factor) = (vec![0u64; l], vec![0.0f32; l], vec![0.0f32; l]);
             let mut voxels = 0;
-            let mut s = start;
-            while s < end {
-                let voxel = voxel_of(keyed[s]);
-                let mut e = s;
-                mean.iter_mut().for_each(|m| *m = 0.0);
-                while e < end && voxel_of(keyed[e]) == voxel {
-                    let row = (keyed[e] & ((1 << ROW_BITS) - 1)) as usize;
-                    mean.iter_mut().zip(&cloud.rows[row * l..(row + 1) * l]).for_each(|(m, &p)| *m += p);
-                    e += 1;
+            for (voxel, rows) in group_by_voxel(keys) {
+                sum.iter_mut().for_each(|s| *s = 0);
+                for &row in rows {
+                    sum.iter_mut().zip(probabilities.row(row as usize)).for_each(|(s, &p)| *s += p as u64);
                 }
-                let n = (e - s) as f32;
-                mean.iter_mut().for_each(|m| *m /= n);
-                contribution_into(&mean, config, &mut factor);
+                let scale = 1.0 / (PROBABILITY_ONE * rows.len() as f32);
+                mean.iter_mut().zip(&sum).for_each(|(m, &s)| *m = s as f32 * scale);
+                contribution_into(&mean, rule, &mut factor);
                 semantics.apply(voxel, &factor, sign);
                 voxels += 1;
-                s = e;
             }
             voxels
         })
         .sum();
-    Ok(FusionStats { points: cloud.len(), voxels, outside })
+    Ok(FusionStats { points, voxels, outside: points - keyed })
+}
+
+/// A block's keys (voxel and row halves) grouped by voxel with a counting pass over the block's 512 voxels: the
+/// rows of each observed voxel, in order of voxel. The order of rows within a voxel does not matter, since their
+/// fixed-point sums are exact.
+fn group_by_voxel(keys: &mut [u32]) -> impl Iterator<Item = (usize, &[u32])> {
+    let mut start = [0u32; BLOCK_VOXELS + 1];
+    for &key in keys.iter() {
+        start[(key >> ROW_BITS) as usize + 1] += 1;
+    }
+    for v in 0..BLOCK_VOXELS {
+        start[v + 1] += start[v];
+    }
+    let mut next = start;
+    let mut rows = vec![0u32; keys.len()];
+    for &key in keys.iter() {
+        let slot = &mut next[(key >> ROW_BITS) as usize];
+        rows[*slot as usize] = key & ((1 << ROW_BITS) - 1);
+        *slot += 1;
+    }
+    keys.copy_from_slice(&rows);
+    let keys = &*keys;
+    (0..BLOCK_VOXELS)
+        .filter(move |&v| start[v + 1] > start[v])
+        .map(move |v| (v, &keys[start[v] as usize..start[v + 1] as usize]))
+}
+
+/// Keys grouped by block: block b's (voxel, row) halves at `keys[offsets[b]..offsets[b + 1]]`.
+struct ByBlock {
+    offsets: Vec<u32>,
+    keys: Vec<u32>,
+}
+
+/// A counting sort of the keys by their block index (upper 32 bits) over `blocks` blocks: two passes over the
+/// keys, where a full sort of them took as long as computing them.
+fn group_by_block(parts: &[(Vec<u64>, usize)], blocks: usize) -> ByBlock {
+    let mut offsets = vec![0u32; blocks + 1];
+    for &key in parts.iter().flat_map(|p| &p.0) {
+        offsets[(key >> 32) as usize + 1] += 1;
+    }
+    for b in 0..blocks {
+        offsets[b + 1] += offsets[b];
+    }
+    let mut next = offsets.clone();
+    let mut keys = vec![0u32; offsets[blocks] as usize];
+    for &key in parts.iter().flat_map(|p| &p.0) {
+        let slot = &mut next[(key >> 32) as usize];
+        keys[*slot as usize] = key as u32;
+        *slot += 1;
+    }
+    ByBlock { offsets, keys }
 }
 
 #[cfg(test)]
@@ -276,5 +423,79 @@ mod tests {
             }
             assert_eq!(cloud.len(), k, "stride {stride}");
         }
+    }
+
+    #[test]
+    fn fusion_gives_each_voxel_the_factor_of_its_cloud_points_mean() {
+        use std::collections::HashMap;
+        let (w, h, classes) = (64u32, 48u32, 4usize);
+        // A slanted, rippled surface 0.6–0.9 m away with holes, seen from a turned and shifted camera.
+        let depth: Vec<u16> = (0..w * h)
+            .map(|i| {
+                let (x, y) = (i % w, i / w);
+                if (x * 7 + y * 3) % 11 == 0 {
+                    0
+                } else {
+                    3000 + (x * 20 + y * 13 + (x * y) % 37) as u16
+                }
+            })
+            .collect();
+        let depth = DepthImage::new(Image::from_vec(w, h, 1, depth).unwrap(), 5000.0).unwrap();
+        let colour = Image::from_vec(w, h, 3, vec![128u8; (w * h * 3) as usize]).unwrap();
+        let camera = PinholeCamera::new(w, h, 50.0, 52.0, 31.5, 23.5);
+        let pose = Pose::from_parts(
+            nalgebra::Translation3::new(0.13, -0.07, 0.41),
+            nalgebra::UnitQuaternion::from_euler_angles(0.1, -0.25, 0.6),
+        );
+        let view = DepthView { depth: &depth, colour: &colour, camera: &camera, world_from_camera: &pose };
+        let (pw, ph) = (21u32, 17u32);
+        let logits: Vec<f32> = (0..classes * (pw * ph) as usize).map(|i| ((i * 7919) % 101) as f32 / 25.0).collect();
+        let p = ClassProbabilities::from_logits(pw, ph, classes, &logits).unwrap();
+        let compact = CompactProbabilities::new(&p);
+        let config = MapConfig { voxel_size: 0.01, ..MapConfig::default() };
+        let mut grid = VoxelGrid::default();
+        crate::integrate::integrate(&mut grid, &config, &view, 1.0);
+        let stats = fuse(&mut grid, &config, &view, &compact, 1.0).unwrap();
+
+        // The reference: the cloud of the same (quantised) probabilities, points grouped by voxel.
+        let cloud = SemanticCloud::from_view(
+            &view,
+            &compact.expand().unwrap(),
+            config.min_depth,
+            config.max_depth,
+            fusion_stride(&config, &camera),
+        )
+        .unwrap();
+        let pose32 = pose.cast::<f32>();
+        let mut groups: HashMap<[i32; 3], Vec<usize>> = HashMap::new();
+        for (k, p) in cloud.points_camera.iter().enumerate() {
+            let q = pose32 * Point3::from(Vector3::from(*p));
+            let v = [q.x, q.y, q.z].map(|c| (c / config.voxel_size).floor() as i32);
+            groups.entry(v).or_default().push(k);
+        }
+        assert_eq!(stats.points, cloud.len());
+        let (mut fused, mut outside) = (0, 0);
+        for (v, points) in &groups {
+            let (b, i) = split_voxel(*v);
+            let Some(block) = grid.block(&b) else {
+                outside += points.len();
+                continue;
+            };
+            let mut mean = vec![0.0f64; classes];
+            for &k in points {
+                mean.iter_mut().zip(cloud.probabilities(k)).for_each(|(m, &p)| *m += p as f64);
+            }
+            let mean: Vec<f32> = mean.iter().map(|m| (m / points.len() as f64) as f32).collect();
+            let mut expected = crate::semantics::contribution(&mean, &config.fusion);
+            crate::semantics::normalise_logs(&mut expected);
+            let got = block.semantics.as_ref().and_then(|s| s.log_probabilities(i)).expect("voxel fused");
+            for (a, b) in got.iter().zip(&expected) {
+                assert!((a - b).abs() < 1e-5, "voxel {v:?}: {got:?} vs {expected:?}");
+            }
+            fused += 1;
+        }
+        assert!(fused > 200, "{fused} voxels");
+        assert_eq!(stats.voxels, fused);
+        assert_eq!(stats.outside, outside);
     }
 }

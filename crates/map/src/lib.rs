@@ -28,9 +28,9 @@ pub use export::{
     material_areas, surface_points, write_areas_csv, write_keyframes, write_labelled_mesh, write_legend_png,
     write_map_folder, KeyframeRecord, MapFolderSummary, MeshColouring,
 };
-pub use fuse::{FusionStats, SemanticCloud};
+pub use fuse::{CompactProbabilities, FusionStats, SemanticCloud};
 pub use integrate::{DepthView, IntegrationStats};
-pub use map::{CompactProbabilities, MapKeyframe, ReintegrationStats, SemanticMap};
+pub use map::{MapKeyframe, ReintegrationStats, SemanticMap};
 pub use mesh::Mesh;
 pub use raycast::RaycastImages;
 pub use store::{read_map, write_map};

@@ -7,7 +7,7 @@ use matfusion_core::se3::rotation_angle;
 use matfusion_core::{ClassProbabilities, DepthImage, Error, Image, PinholeCamera, Pose, Result};
 
 use crate::config::MapConfig;
-use crate::fuse::{fuse, FusionStats, SemanticCloud};
+use crate::fuse::{fuse, CompactProbabilities, FusionStats};
 use crate::grid::VoxelGrid;
 use crate::integrate::{integrate, DepthView, IntegrationStats};
 use crate::mesh::{extract_mesh, Mesh};
@@ -211,38 +211,8 @@ fn apply_keyframe(
     let view = keyframe.view();
     let geometry = integrate(grid, config, &view, sign);
     let fusion = match &keyframe.probabilities {
-        Some(compact) => {
-            // Points at most a voxel apart at the far limit (see `SemanticCloud::from_view`).
-            let f = keyframe.camera.fx.min(keyframe.camera.fy);
-            let stride = ((config.voxel_size as f64 * f / config.max_depth as f64).floor() as u32).max(1);
-            let cloud =
-                SemanticCloud::from_view(&view, &compact.expand()?, config.min_depth, config.max_depth, stride)?;
-            fuse(grid, &config.fusion, config.voxel_size, &cloud, &view, sign)?
-        }
+        Some(compact) => fuse(grid, config, &view, compact, sign)?,
         None => FusionStats::default(),
     };
     Ok((geometry, fusion))
-}
-
-/// Class probabilities in 16-bit fixed point (resolution 1/65535).
-#[derive(Debug, Clone, PartialEq)]
-pub struct CompactProbabilities {
-    width: u32,
-    height: u32,
-    classes: usize,
-    data: Vec<u16>,
-}
-
-impl CompactProbabilities {
-    /// Quantises `p`.
-    pub fn new(p: &ClassProbabilities) -> Self {
-        let data = p.data().iter().map(|&v| (v * 65535.0).round() as u16).collect();
-        CompactProbabilities { width: p.width(), height: p.height(), classes: p.classes(), data }
-    }
-
-    /// The probabilities back as f32 (the same values every time).
-    pub fn expand(&self) -> Result<ClassProbabilities> {
-        let data = self.data.iter().map(|&q| q as f32 / 65535.0).collect();
-        ClassProbabilities::new(self.width, self.height, self.classes, data)
-    }
 }

@@ -98,6 +98,44 @@ fn re_integration_follows_a_pose_correction() {
 }
 
 #[test]
+fn re_integration_moves_a_keyframes_materials_exactly() {
+    // A labelled keyframe integrated with a wrong pose, then corrected: every voxel's distribution equals the one
+    // of a map built with the right pose from the start, and none is left where the wrong pose put the surface.
+    let scene = Scene::wall_and_box(1.5);
+    let cam = camera();
+    let truth = looking_forward([0.0, 0.0, 0.0], 0.0, 0.0);
+    let wrong = looking_forward([0.03, -0.02, 0.06], 0.02, 0.0);
+    let (depth, colour) = shared(scene.render(&cam, &truth));
+    let (w, h, classes) = (cam.width / 2, cam.height / 2, 23usize);
+    let logits: Vec<f32> = (0..classes * (w * h) as usize).map(|i| ((i * 7919) % 97) as f32 / 20.0).collect();
+    let probabilities = ClassProbabilities::from_logits(w, h, classes, &logits).unwrap();
+    let mut moved = SemanticMap::new(MapConfig::default(), classes).unwrap();
+    moved.integrate_keyframe(3, depth.clone(), colour.clone(), cam, wrong, Some(&probabilities)).unwrap();
+    assert_eq!(moved.update_poses(|_| Some(truth)).unwrap().reintegrated, 1);
+    let mut direct = SemanticMap::new(MapConfig::default(), classes).unwrap();
+    direct.integrate_keyframe(3, depth, colour, cam, truth, Some(&probabilities)).unwrap();
+    let distributions = |map: &SemanticMap| {
+        let mut all = Vec::new();
+        for (b, block) in map.grid().iter() {
+            if let Some(s) = &block.semantics {
+                all.extend(s.voxels().map(|i| (b, i, s.log_probabilities(i).unwrap())));
+            }
+        }
+        all.sort_by_key(|(b, i, _)| (*b, *i));
+        all
+    };
+    let (got, expected) = (distributions(&moved), distributions(&direct));
+    assert!(expected.len() > 1000, "{} voxels with materials", expected.len());
+    assert_eq!(got.len(), expected.len());
+    for ((b, i, a), (b2, i2, e)) in got.iter().zip(&expected) {
+        assert_eq!((b, i), (b2, i2));
+        for (x, y) in a.iter().zip(e) {
+            assert!((x - y).abs() < 1e-4, "block {b:?} voxel {i}: {x} vs {y}");
+        }
+    }
+}
+
+#[test]
 fn outputs_parse_with_an_independent_reader() {
     use ply_rs_bw::parser::Parser;
     use ply_rs_bw::ply::{DefaultElement, Property};
