@@ -72,21 +72,25 @@ impl<'a> Sampler<'a> {
     /// voxel the back-projected points fell in holds the distribution.
     pub fn label_near(&self, g: [f32; 3]) -> Option<(u8, f32)> {
         let centre = g.map(|c| c.round() as i32);
-        let mut best: Option<(f32, (u8, f32))> = None;
+        // The nearest voxel first, then its distribution's maximum: `best` costs an exponential per class, and
+        // meshing asks this for every vertex.
+        let mut nearest: Option<(f32, &Block, usize)> = None;
         for dz in -1..=1 {
             for dy in -1..=1 {
                 for dx in -1..=1 {
                     let v = [centre[0] + dx, centre[1] + dy, centre[2] + dz];
                     let Some((block, i)) = self.voxel(v) else { continue };
-                    let Some(label) = block.semantics.as_ref().and_then(|s| s.best(i)) else { continue };
+                    if !block.semantics.as_ref().is_some_and(|s| s.has(i)) {
+                        continue;
+                    }
                     let d2 = (0..3).map(|k| (v[k] as f32 - g[k]).powi(2)).sum::<f32>();
-                    if best.is_none_or(|(bd, _)| d2 < bd) {
-                        best = Some((d2, label));
+                    if nearest.is_none_or(|(bd, _, _)| d2 < bd) {
+                        nearest = Some((d2, block, i));
                     }
                 }
             }
         }
-        best.map(|(_, label)| label)
+        nearest.and_then(|(_, block, i)| block.semantics.as_ref()?.best(i))
     }
 
     /// Colour of the observed voxel nearest to `g`.
