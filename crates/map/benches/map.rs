@@ -1,10 +1,12 @@
 //! Map figures. `cargo bench -p matfusion-map --bench map` prints `key: value` lines.
 //! - `tsdf`: integration ms/frame and memory at 640×480 on TUM fr1/rpy head with ground-truth poses, 1/2/4 cm voxels,
 //!   1 and 2 threads, side by side with Open3D's TSDF integration on the same frames and poses (same run).
+//! - `keyframes`: keyframe integration and re-integration with material fusion on TUM frames, ms per keyframe for
+//!   320×240 and 640×480 class probabilities and without them.
 //! - `fusion`: 3D vs 2D material scores on unseen synthetic rooms with the simulated segmenter: plain vs calibrated
 //!   Bayes (floor only, and tempered with α = 0.5), full vs quantised storage, with and without the voxel CRF.
 //!
-//! `MAP_BENCH=tsdf,fusion` picks parts; `MAP_BENCH_VOXELS=0.01,0.02,0.04` the voxel sizes; `MAP_BENCH_PEER=0` skips Open3D; `MAP_BENCH_FRAMES` (default 150) and
+//! `MAP_BENCH=tsdf,keyframes,fusion` picks parts; `MAP_BENCH_VOXELS=0.01,0.02,0.04` the voxel sizes; `MAP_BENCH_PEER=0` skips Open3D; `MAP_BENCH_FRAMES` (default 150) and
 //! `MAP_BENCH_SEEDS` (default 8101,8102) set the synthetic runs.
 
 use std::path::{Path, PathBuf};
@@ -12,7 +14,7 @@ use std::process::Command;
 use std::sync::Arc;
 use std::time::Instant;
 
-use matfusion_core::{Image, PinholeCamera, Pose, NUM_MATERIALS};
+use matfusion_core::{ClassProbabilities, Image, PinholeCamera, Pose, NUM_MATERIALS};
 use matfusion_eval::simulated::{simulated_probabilities, SimulatedSegmenterConfig};
 use matfusion_io::{open_dataset, DatasetConfig};
 use matfusion_map::{
@@ -65,9 +67,9 @@ fn open3d(dir: &Path, voxel: f32, backend: &str, threads: usize) -> Option<Vec<(
     pairs.iter().any(|(k, _)| k == "integrate_ms_per_frame").then_some(pairs)
 }
 
-fn tsdf() {
-    let dir = shared().join("data/tum_fr1_rpy_head");
-    let dataset = open_dataset(&dir, &DatasetConfig::default()).expect("fr1/rpy head opens");
+/// The undistorted frames of TUM fr1/rpy head with ground-truth poses, and their camera.
+fn tum_frames(dir: &Path) -> (Vec<Frame>, PinholeCamera) {
+    let dataset = open_dataset(dir, &DatasetConfig::default()).expect("fr1/rpy head opens");
     let mut frames = Vec::new();
     let mut camera = PinholeCamera::new(1, 1, 1.0, 1.0, 0.0, 0.0);
     let undistort = matfusion_core::frame::UndistortMap::new(&dataset.header().camera);
@@ -77,6 +79,47 @@ fn tsdf() {
         camera = f.camera;
         frames.push(Frame { depth: f.depth, colour: f.colour, pose });
     }
+    (frames, camera)
+}
+
+/// Keyframe integration with material fusion and its re-integration after a pose correction, as `matfusion run`
+/// does them: every 6th TUM frame (40 keyframes) with class probabilities of a network's output size (softmax of
+/// random logits), ms per keyframe; the same without probabilities.
+fn keyframes() {
+    let (frames, camera) = tum_frames(&shared().join("data/tum_fr1_rpy_head"));
+    let frames: Vec<&Frame> = frames.iter().step_by(6).collect();
+    let shift = Pose::from_parts(nalgebra::Translation3::new(0.02, 0.0, 0.0), nalgebra::UnitQuaternion::identity());
+    for (pw, ph) in [(0, 0), (320u32, 240u32), (640, 480)] {
+        let probabilities: Vec<Option<ClassProbabilities>> = (0..frames.len())
+            .map(|k| {
+                (pw > 0).then(|| {
+                    let logits = matfusion_crf::testing::uniform_f32(k as u64 + 1, NUM_MATERIALS * (pw * ph) as usize)
+                        .iter()
+                        .map(|v| 6.0 * v)
+                        .collect::<Vec<f32>>();
+                    ClassProbabilities::from_logits(pw, ph, NUM_MATERIALS, &logits).expect("probabilities")
+                })
+            })
+            .collect();
+        let mut map = SemanticMap::new(MapConfig::default(), NUM_MATERIALS).expect("map");
+        let start = Instant::now();
+        for (k, (f, p)) in frames.iter().zip(&probabilities).enumerate() {
+            let (depth, colour) = (Arc::new(f.depth.clone()), Arc::new(f.colour.clone()));
+            map.integrate_keyframe(k, depth, colour, camera, f.pose, p.as_ref()).expect("keyframe");
+        }
+        let integrate_ms = start.elapsed().as_secs_f64() * 1e3 / frames.len() as f64;
+        let start = Instant::now();
+        let moved = map.update_poses(|k| Some(shift * frames[k].pose)).expect("corrected").reintegrated;
+        let reintegrate_ms = start.elapsed().as_secs_f64() * 1e3 / moved.max(1) as f64;
+        let key = if pw == 0 { "keyframes_unlabelled".to_string() } else { format!("keyframes_{pw}x{ph}") };
+        println!("{key}_integrate_ms: {integrate_ms:.1}");
+        println!("{key}_reintegrate_ms: {reintegrate_ms:.1} ({moved} keyframes moved)");
+    }
+}
+
+fn tsdf() {
+    let dir = shared().join("data/tum_fr1_rpy_head");
+    let (frames, camera) = tum_frames(&dir);
     println!("tsdf_frames: {} ({}x{}, ground-truth poses, undistorted)", frames.len(), camera.width, camera.height);
     println!("tsdf_load_average_start: {}", load_average());
     let voxels: Vec<f32> = std::env::var("MAP_BENCH_VOXELS")
@@ -252,6 +295,9 @@ fn main() {
     }
     if wanted("tsdf") {
         tsdf();
+    }
+    if wanted("keyframes") {
+        keyframes();
     }
     if wanted("fusion") {
         let frames = std::env::var("MAP_BENCH_FRAMES").ok().and_then(|v| v.parse().ok()).unwrap_or(150);
