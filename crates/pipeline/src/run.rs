@@ -390,7 +390,8 @@ fn map_keyframes(mut map: SemanticMap, messages: Receiver<MapperMessage>) -> Res
     let mut latest: HashMap<usize, Pose> = HashMap::new();
     let (mut labelled, mut reintegrated, mut reintegration_seconds) = (0, 0, 0.0);
     let mut mapping_seconds = Vec::new();
-    for message in messages {
+    let mut next = messages.recv().ok();
+    while let Some(message) = next.take() {
         match message {
             MapperMessage::Keyframe(job, probabilities) => {
                 let start = Instant::now();
@@ -410,9 +411,25 @@ fn map_keyframes(mut map: SemanticMap, messages: Receiver<MapperMessage>) -> Res
             MapperMessage::Corrections(poses) => {
                 let start = Instant::now();
                 latest.extend(poses);
+                // Each correction holds the pose of every keyframe made so far, so corrections queued right behind
+                // this one supersede it: the map moves once, to the last of them (loop closures come in bursts
+                // while the mapper integrates a keyframe, and every correction re-integrated the keyframes it moved).
+                loop {
+                    match messages.try_recv() {
+                        Ok(MapperMessage::Corrections(later)) => latest.extend(later),
+                        Ok(other) => {
+                            next = Some(other);
+                            break;
+                        }
+                        Err(_) => break,
+                    }
+                }
                 reintegrated += map.update_poses(|id| latest.get(&id).copied())?.reintegrated;
                 reintegration_seconds += start.elapsed().as_secs_f64();
             }
+        }
+        if next.is_none() {
+            next = messages.recv().ok();
         }
     }
     Ok(MapperOutcome { map, labelled, reintegrated, mapping_seconds, reintegration_seconds })
@@ -454,4 +471,31 @@ fn peak_memory_mb() -> f64 {
                 .and_then(|v| v.trim().trim_end_matches("kB").trim().parse::<f64>().ok())
         })
         .map_or(0.0, |kb| kb / 1024.0)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use matfusion_core::{DepthImage, Image, PinholeCamera};
+    use matfusion_map::MapConfig;
+
+    #[test]
+    fn a_burst_of_corrections_moves_the_map_once_to_the_last() {
+        let (w, h) = (32u32, 24u32);
+        let depth =
+            DepthImage::new(Image::from_vec(w, h, 1, vec![5000u16; (w * h) as usize]).unwrap(), 5000.0).unwrap();
+        let colour = Image::from_vec(w, h, 3, vec![90u8; (w * h * 3) as usize]).unwrap();
+        let camera = PinholeCamera::new(w, h, 30.0, 30.0, 15.5, 11.5);
+        let frame = Arc::new(RgbdFrame::new(0, 0.0, colour, depth, camera).unwrap());
+        let at = |x: f64| Pose::translation(x, 0.0, 0.0);
+        let (tx, rx) = sync_channel(8);
+        tx.send(MapperMessage::Keyframe(KeyframeJob { id: 4, frame, world_from_camera: at(0.0) }, None)).unwrap();
+        tx.send(MapperMessage::Corrections(vec![(4, at(0.05))])).unwrap();
+        tx.send(MapperMessage::Corrections(vec![(4, at(0.10))])).unwrap();
+        drop(tx);
+        let outcome = map_keyframes(SemanticMap::new(MapConfig::default(), NUM_MATERIALS).unwrap(), rx).unwrap();
+        assert_eq!(outcome.reintegrated, 1);
+        let moved = outcome.map.keyframes()[0].world_from_camera;
+        assert!((moved.translation.vector.x - 0.10).abs() < 1e-12, "{moved:?}");
+    }
 }
