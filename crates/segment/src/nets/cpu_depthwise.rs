@@ -17,7 +17,7 @@ use burn::tensor::{DType, Tensor};
 use rayon::prelude::*;
 
 use super::cpu_conv::{run_on_host, HostOperation};
-use super::layers::{is_cpu_inference, relu6};
+use super::layers::{is_cpu_inference, relu6, relu6_value};
 
 /// `relu6(conv.forward(x))` for a depthwise convolution (`groups` = input channels = output channels).
 pub fn depthwise_relu6(conv: &Conv2d, x: Tensor<4>) -> Tensor<4> {
@@ -175,11 +175,7 @@ impl Depthwise {
             }
         }
         for (row, values) in out.chunks_exact_mut(ow).zip(acc.chunks(qw)) {
-            for (o, &v) in row.iter_mut().zip(values) {
-                // Two selects (NaN fails both comparisons and stays), as in the ReLU6 operation.
-                let low = if v < 0.0 { 0.0 } else { v };
-                *o = if low > 6.0 { 6.0 } else { low };
-            }
+            row.iter_mut().zip(values).for_each(|(o, &v)| *o = relu6_value(v));
         }
     }
 }

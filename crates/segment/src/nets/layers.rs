@@ -77,6 +77,18 @@ pub fn is_cpu_inference(device: &Device) -> bool {
     !device.is_autodiff() && matches!(device.as_dispatch(), DispatchDevice::Flex(_))
 }
 
+/// `min(max(v, 0), 6)` as two selects (NaN fails both comparisons and stays, as with burn's clamp): vectorises,
+/// unlike `f32::clamp`.
+#[inline(always)]
+pub(crate) fn relu6_value(v: f32) -> f32 {
+    let low = if v < 0.0 { 0.0 } else { v };
+    if low > 6.0 {
+        6.0
+    } else {
+        low
+    }
+}
+
 /// min(max(x, 0), 6): EfficientNet-Lite's activation. On the CPU backend without autodiff (inference) it is
 /// [`Relu6Backend::relu6`]; elsewhere burn's `clamp`, whose autodiff records the backward pass.
 pub fn relu6(x: Tensor<4>) -> Tensor<4> {
@@ -102,11 +114,7 @@ impl Relu6Backend for Flex {
         }
         let n = x.layout().num_elements();
         x.storage_mut::<f32>()[..n].par_chunks_mut(1 << 14).for_each(|chunk| {
-            for v in chunk {
-                // Two selects (NaN fails both comparisons and stays): vectorises, unlike `f32::clamp`.
-                let low = if *v < 0.0 { 0.0 } else { *v };
-                *v = if low > 6.0 { 6.0 } else { low };
-            }
+            chunk.iter_mut().for_each(|v| *v = relu6_value(*v));
         });
         x
     }
