@@ -113,6 +113,10 @@ impl<'a> BackProjection<'a> {
             return Err(Error::Invalid(format!("probabilities of {pw}×{ph} pixels: 1 to 2^23 pixels are fused")));
         }
         let cam: &PinholeCamera = view.camera;
+        if !cam.distortion.is_zero() {
+            // The per-column and per-row ray tables hold for an ideal pinhole only.
+            return Err(Error::Invalid("semantic cloud: the map back-projects undistorted images only".into()));
+        }
         let (w, h) = (cam.width, cam.height);
         // The same mapping as `ClassProbabilities::pixel_for`.
         let cover = |i: u32, size: u32, of: u32| (((i as u64 * size as u64) / of.max(1) as u64) as u32).min(size - 1);

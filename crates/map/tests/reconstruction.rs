@@ -6,7 +6,7 @@ use common::{camera, looking_forward, shared, views, Scene};
 use matfusion_core::{ClassProbabilities, Image};
 use matfusion_map::{
     material_areas, read_map, surface_points, write_areas_csv, write_labelled_mesh, write_legend_png, write_map,
-    DepthView, MapConfig, MeshColouring, SemanticMap,
+    DepthView, MapConfig, MeshColouring, SemanticCloud, SemanticMap,
 };
 
 fn map_of(scene: &Scene, voxel: f32) -> SemanticMap {
@@ -218,4 +218,11 @@ fn bad_input_is_an_error_not_a_panic() {
     assert!(map.integrate_frame(&view, "frame 5").unwrap_err().to_string().contains("frame 5: pose"));
     assert!(MapConfig { voxel_size: 0.0, ..MapConfig::default() }.validate().is_err());
     assert!(SemanticMap::new(MapConfig::default(), 0).is_err());
+    // The semantic cloud of a distorted camera (the map takes undistorted images only) is an error.
+    let mut distorted = cam;
+    distorted.distortion.k1 = 0.1;
+    let view = DepthView { depth: &d, colour: &c, camera: &distorted, world_from_camera: &views()[0] };
+    let p = ClassProbabilities::new(4, 4, 3, vec![1.0 / 3.0; 48]).unwrap();
+    let err = SemanticCloud::from_view(&view, &p, 0.1, 3.0, 1).unwrap_err();
+    assert!(err.to_string().contains("undistorted"), "{err}");
 }
