@@ -11,7 +11,9 @@ use std::time::{Duration, Instant};
 
 use serde::Serialize;
 
-use matfusion_core::{ClassProbabilities, Error, Pose, Result, RgbdFrame, StampedPose, Trajectory, NUM_MATERIALS};
+use matfusion_core::{
+    ClassProbabilities, Error, Image, Pose, Result, RgbdFrame, StampedPose, Trajectory, NUM_MATERIALS,
+};
 use matfusion_eval::absolute_trajectory_error;
 use matfusion_io::Dataset;
 use matfusion_map::{KeyframeRecord, SemanticMap};
@@ -177,7 +179,7 @@ pub fn run(
     let (frame_tx, frame_rx) = sync_channel::<(usize, Result<RgbdFrame>, f64)>(config.queues.frames);
     let (job_tx, job_rx) = sync_channel::<KeyframeJob>(config.queues.keyframes);
     let (map_tx, map_rx) = sync_channel::<MapperMessage>(config.queues.keyframes);
-    let (prediction_tx, prediction_rx) = std::sync::mpsc::channel::<(usize, Option<Result<ClassProbabilities>>, f64)>();
+    let (prediction_tx, prediction_rx) = std::sync::mpsc::channel::<Prediction>();
 
     let mapper_outcome = std::thread::scope(|scope| -> Result<MapperOutcome> {
         let dropped = &dropped;
@@ -252,7 +254,7 @@ pub fn run(
         let Some(&n) = keyframe_slot.get(&id) else { continue };
         segmentation_seconds.push(seconds);
         match result {
-            Some(Ok(p)) => keyframes[n].prediction = Some(p.argmax().0),
+            Some(Ok(labels)) => keyframes[n].prediction = Some(labels),
             Some(Err(e)) => segmentation_failures.push((keyframes[n].index, e.to_string())),
             None => {}
         }
@@ -347,6 +349,10 @@ fn read_frames(
     }
 }
 
+/// A keyframe's single-frame prediction for the outputs: its id, its labels (or the segmenter's error; none
+/// without a segmenter) and the seconds segmentation took.
+type Prediction = (usize, Option<Result<Image<u8>>>, f64);
+
 /// The segmentation worker: probabilities for each keyframe due (see `SegmentationConfig::min_interval_s`),
 /// forwarded with it to the mapper; keyframes not due go to the mapper without probabilities and are counted.
 fn segment_keyframes(
@@ -355,7 +361,7 @@ fn segment_keyframes(
     not_segmented: &AtomicUsize,
     jobs: Receiver<KeyframeJob>,
     map_tx: SyncSender<MapperMessage>,
-    predictions: std::sync::mpsc::Sender<(usize, Option<Result<ClassProbabilities>>, f64)>,
+    predictions: std::sync::mpsc::Sender<Prediction>,
 ) {
     let mut last_segmented: Option<f64> = None;
     for job in jobs {
@@ -366,9 +372,11 @@ fn segment_keyframes(
                 let start = Instant::now();
                 let result = s.segment(&job.frame);
                 let seconds = start.elapsed().as_secs_f64();
-                let probabilities = result.as_ref().ok().cloned();
-                let _ = predictions.send((job.id, Some(result), seconds));
-                probabilities
+                // Only the labels wait for the end of the run: the probabilities (7 MB at 320×240) go on to the
+                // mapper, which keeps them in 16-bit form.
+                let labels = result.as_ref().map(|p| p.argmax().0).map_err(|e| Error::Invalid(e.to_string()));
+                let _ = predictions.send((job.id, Some(labels), seconds));
+                result.ok()
             }
             Some(_) => {
                 not_segmented.fetch_add(1, Ordering::Relaxed);
