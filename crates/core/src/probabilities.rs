@@ -28,7 +28,11 @@ impl ClassProbabilities {
                 data.len()
             )));
         }
-        if let Some(i) = data.iter().position(|p| !(0.0..=1.0).contains(p)) {
+        // A branch-free pass first (it vectorises; a search that stops at the first bad value does not), the
+        // search only to name the value.
+        let all_probabilities =
+            data.chunks(4096).all(|chunk| chunk.iter().fold(true, |ok, p| ok & (0.0..=1.0).contains(p)));
+        if let Some(i) = data.iter().position(|p| !(0.0..=1.0).contains(p)).filter(|_| !all_probabilities) {
             let pixel = i % (width as usize * height as usize);
             return Err(Error::Invalid(format!(
                 "class probabilities: value {} of class {} at pixel ({}, {}) is not a probability",
@@ -99,17 +103,22 @@ impl ClassProbabilities {
         (sx.min(self.width - 1), sy.min(self.height - 1))
     }
 
-    /// The most probable class per pixel and its probability.
+    /// The most probable class per pixel (the first of equals) and its probability.
     pub fn argmax(&self) -> (Image<u8>, Image<f32>) {
         let n = self.width as usize * self.height as usize;
         let mut labels = Image::filled(self.width, self.height, 1, 0u8);
         let mut confidence = Image::filled(self.width, self.height, 1, 0.0f32);
-        for i in 0..n {
-            let (best, p) = (0..self.classes)
-                .map(|c| (c, self.data[c * n + i]))
-                .fold((0, f32::NEG_INFINITY), |a, b| if b.1 > a.1 { b } else { a });
-            labels.data_mut()[i] = best.min(254) as u8;
-            confidence.data_mut()[i] = p;
+        let (first, others) = self.data.split_at(n);
+        confidence.data_mut().copy_from_slice(first);
+        // Plane by plane against a running maximum: contiguous, branch-free selects that vectorise, where a
+        // pixel's walk over the classes reads L strided values one at a time (6 % of `matfusion segment`).
+        for (c, plane) in others.chunks_exact(n).enumerate() {
+            let c = (c + 1).min(254) as u8;
+            for ((label, best), &p) in labels.data_mut().iter_mut().zip(confidence.data_mut().iter_mut()).zip(plane) {
+                let higher = p > *best;
+                *best = if higher { p } else { *best };
+                *label = if higher { c } else { *label };
+            }
         }
         (labels, confidence)
     }
@@ -128,6 +137,38 @@ mod tests {
         assert_eq!(labels.data(), &[1, 0]);
         assert!((conf.data()[1] - 1.0 / (1.0 + (-2.0f32).exp())).abs() < 1e-6);
         assert_eq!(p.pixel_for(639, 479, 640, 480), (1, 0));
+    }
+
+    #[test]
+    fn argmax_is_each_pixels_first_most_probable_class() {
+        // Values on a coarse grid, so that many pixels have equal maxima (the first class of them wins).
+        let (w, h, classes) = (7u32, 5u32, 6usize);
+        let n = (w * h) as usize;
+        let mut state = 12345u64;
+        let data: Vec<f32> = (0..n * classes)
+            .map(|_| {
+                state = state.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+                ((state >> 33) % 4) as f32 / 4.0
+            })
+            .collect();
+        let (labels, confidence) = ClassProbabilities::new(w, h, classes, data.clone()).unwrap().argmax();
+        let mut ties = 0;
+        for i in 0..n {
+            let values: Vec<f32> = (0..classes).map(|c| data[c * n + i]).collect();
+            let max = values.iter().cloned().fold(f32::NEG_INFINITY, f32::max);
+            let first = values.iter().position(|&v| v == max).unwrap();
+            ties += usize::from(values.iter().filter(|&&v| v == max).count() > 1);
+            assert_eq!((labels.data()[i], confidence.data()[i]), (first as u8, max), "pixel {i}");
+        }
+        assert!(ties > 0, "the test needs pixels with equal maxima");
+    }
+
+    #[test]
+    fn a_value_outside_zero_to_one_is_named() {
+        let mut data = vec![0.5f32; 2 * 4 * 3];
+        data[12 + 5] = 1.5;
+        let message = ClassProbabilities::new(4, 3, 2, data).unwrap_err().to_string();
+        assert!(message.contains("value 1.5 of class 1 at pixel (1, 1)"), "{message}");
     }
 
     #[test]
