@@ -52,6 +52,14 @@ pub struct NetworkSegmenter {
     pub crf_iterations: Option<usize>,
 }
 
+/// The CRF-RNN grid of a run's keyframe segmentation, [`CrfRnnConfig::subsample`]: the mean field on a grid twice as
+/// coarse per axis. On unseen synthetic frames at 320×240 it keeps four fifths of the CRF's gain (mIoU 0.598
+/// without the CRF, 0.636 with it as trained, 0.629 on this grid) for about half of its time, and a keyframe's
+/// segmentation is the longest chain of a run.
+///
+/// [`CrfRnnConfig::subsample`]: matfusion_segment::CrfRnnConfig::subsample
+pub const RUN_CRF_SUBSAMPLE: usize = 2;
+
 impl NetworkSegmenter {
     /// Loads `default` or a `.safetensors` model; its classes must be the 23 materials in matfusion's order.
     pub fn load(spec: &str) -> Result<Self> {
@@ -61,14 +69,25 @@ impl NetworkSegmenter {
         if !model.has_material_classes() {
             return Err(Error::Invalid(format!("model {spec}: its classes are not the 23 MINC materials")));
         }
-        Ok(NetworkSegmenter { model, device, input_size: None, crf_iterations: None })
+        Ok(NetworkSegmenter { model, device, input_size: None, crf_iterations: None }
+            .with_crf_subsample(RUN_CRF_SUBSAMPLE))
+    }
+
+    /// The same segmenter with the CRF-RNN's mean field on a grid `factor` times coarser per axis (1: as trained).
+    pub fn with_crf_subsample(mut self, factor: usize) -> Self {
+        self.model.net = self.model.net.with_crf_subsample(factor);
+        self
     }
 }
 
 impl Segmenter for NetworkSegmenter {
     fn name(&self) -> String {
         let crf = self.crf_iterations.or(self.model.card.crf.as_ref().map(|c| c.iterations)).unwrap_or(0);
-        format!("{} network, CRF-RNN T={crf}", self.model.card.architecture.name())
+        let grid = match self.model.net.crf.as_ref().map(|c| c.config.subsample) {
+            Some(factor) if factor > 1 && crf > 0 => format!(" on a {factor}× coarser grid"),
+            _ => String::new(),
+        };
+        format!("{} network, CRF-RNN T={crf}{grid}", self.model.card.architecture.name())
     }
 
     fn segment(&mut self, frame: &RgbdFrame) -> Result<ClassProbabilities> {

@@ -86,25 +86,30 @@ fn speed() {
         };
         let net = Network::new(architecture, 23, &device);
         let crf = CrfRnn::new(23, CrfRnnConfig::default(), &device);
+        let coarse_crf = CrfRnn::new(23, CrfRnnConfig { subsample: 2, ..CrfRnnConfig::default() }, &device);
         for (h, w) in [(224usize, 224usize), (240, 320), (500, 500)] {
             let input = Tensor::<4>::random([1, 3, h, w], Distribution::Uniform(-1.0, 1.0), &device);
             // The CRF's cost follows the image (its bilateral lattice has a point per distinct colour cell): a real
             // TUM frame, not noise, which would give every pixel its own cell.
             let image = Tensor::<4>::from_data(TensorData::new(real_frame(w, h), [1, 3, h, w]), &device);
             let _ = net.forward(input.clone()).into_data(); // warm-up
-            let (mut plain, mut with_crf) = (Vec::new(), Vec::new());
+            let (mut plain, mut with_crf, mut with_coarse_crf) = (Vec::new(), Vec::new(), Vec::new());
             for _ in 0..repeats {
                 let start = Instant::now();
                 let logits = net.forward(input.clone());
                 // Reading the data back forces the computation to finish before the clock stops.
                 drop(logits.clone().into_data());
                 plain.push(start.elapsed().as_secs_f64() * 1e3);
-                drop(crf.forward(logits, image.clone()).expect("shapes fit").into_data());
+                drop(crf.forward(logits.clone(), image.clone()).expect("shapes fit").into_data());
                 with_crf.push(start.elapsed().as_secs_f64() * 1e3);
+                let coarse_start = Instant::now();
+                drop(coarse_crf.forward(logits, image.clone()).expect("shapes fit").into_data());
+                with_coarse_crf.push(plain.last().copied().unwrap_or(0.0) + coarse_start.elapsed().as_secs_f64() * 1e3);
             }
             let key = format!("{}_{}x{}", architecture.name(), w, h);
             println!("{key}_ms: {:.1}", median(plain));
             println!("{key}_crf5_ms: {:.1}", median(with_crf));
+            println!("{key}_crf5_subsample2_ms: {:.1}", median(with_coarse_crf));
             if architecture == Architecture::Fcn8s {
                 if let Some(python) = &ort {
                     match ort_ms(python, h, w, repeats) {
@@ -131,13 +136,16 @@ fn accuracy() {
         data.size[0],
         data.size[1]
     );
-    for t in [0usize, 5, 10] {
-        let variant = SegmentationModel { net: model.net.with_crf_iterations(t), card: model.card.clone() };
+    for (t, subsample) in [(0usize, 1usize), (5, 1), (10, 1), (5, 2), (10, 2)] {
+        let net = model.net.with_crf_iterations(t).with_crf_subsample(subsample);
+        let variant = SegmentationModel { net, card: model.card.clone() };
         let start = Instant::now();
         let s = evaluate(&variant, &frames, &device).expect("evaluates").scores();
         let ms = start.elapsed().as_secs_f64() * 1e3 / frames.len() as f64;
+        let name =
+            if subsample == 1 { format!("default_crf{t}") } else { format!("default_crf{t}_subsample{subsample}") };
         println!(
-            "default_crf{t}: pixel_acc {:.4} mean_acc {:.4} miou {:.4} fwiou {:.4} ms_per_frame {ms:.1}",
+            "{name}: pixel_acc {:.4} mean_acc {:.4} miou {:.4} fwiou {:.4} ms_per_frame {ms:.1}",
             s.pixel_accuracy, s.mean_accuracy, s.mean_iou, s.frequency_weighted_iou
         );
     }

@@ -19,6 +19,10 @@ pub struct CrfRnnConfig {
     pub crf: DenseCrfConfig,
     /// Mean-field iterations T (the seed: 5 in training, 5 or 10 at test time).
     pub iterations: usize,
+    /// Inference only: the mean field runs on a grid `subsample` times coarser in each axis (logits and image
+    /// averaged over its cells, the kernels' pixel scales divided by it), and its pairwise energies, interpolated
+    /// back, correct the full-resolution logits (see [`marginals_host`]). 1: the layer as trained.
+    pub subsample: usize,
 }
 
 impl Default for CrfRnnConfig {
@@ -29,7 +33,7 @@ impl Default for CrfRnnConfig {
             exclude_self: true,
             ..DenseCrfConfig::default()
         };
-        CrfRnnConfig { crf, iterations: 5 }
+        CrfRnnConfig { crf, iterations: 5, subsample: 1 }
     }
 }
 
@@ -111,12 +115,155 @@ pub fn marginals_host<T: Real>(
     shape: BatchShape,
     config: &CrfRnnConfig,
 ) -> Result<Vec<T>, SegmentError> {
+    let factor = config.subsample.max(1);
     let mut out = Vec::with_capacity(logits.len());
     for b in 0..shape.batch {
-        let (crf, unary) = batch_crf(logits, weights, compatibility, image, shape, config, b)?;
-        out.extend(interleaved_to_planar(&crf.marginals(&unary, config.iterations)?, shape.classes));
+        if factor == 1 {
+            let (crf, unary) = batch_crf(logits, weights, compatibility, image, shape, config, b)?;
+            out.extend(interleaved_to_planar(&crf.marginals(&unary, config.iterations)?, shape.classes));
+        } else {
+            out.extend(subsampled_marginals(logits, weights, compatibility, image, shape, config, b, factor)?);
+        }
     }
     Ok(out)
+}
+
+/// Batch item b's marginals with the mean field on a grid `factor` times coarser: there
+/// `Q_c = softmax(logits_c − P)` after T steps, so `P = logits_c − ln Q_c` (up to a per-cell constant, which a
+/// softmax ignores) is the pairwise energy the CRF settled on. Interpolated bilinearly back to every pixel, it
+/// corrects the full-resolution logits: `Q = softmax(logits − P↑)`. The network's own detail stays, and the CRF
+/// costs about `factor²` times less (two lattices of a quarter of the points at 2).
+#[allow(clippy::too_many_arguments)]
+fn subsampled_marginals<T: Real>(
+    logits: &[T],
+    weights: &[T],
+    compatibility: &[T],
+    image: &[T],
+    shape: BatchShape,
+    config: &CrfRnnConfig,
+    b: usize,
+    factor: usize,
+) -> Result<Vec<T>, SegmentError> {
+    let (l, n) = (shape.classes, shape.pixels());
+    let fine = Grid { width: shape.width, height: shape.height };
+    let coarse = Grid { width: shape.width.div_ceil(factor), height: shape.height.div_ceil(factor) };
+    let coarse_logits = cell_means(&logits[b * l * n..(b + 1) * l * n], fine, coarse, factor);
+    let coarse_image = cell_means(&image[b * 3 * n..(b + 1) * 3 * n], fine, coarse, factor);
+    let coarse_shape = BatchShape { batch: 1, classes: l, height: coarse.height, width: coarse.width };
+    let mut coarse_config = config.clone();
+    coarse_config.crf.sxy_gauss /= factor as f32;
+    coarse_config.crf.sxy_bilateral /= factor as f32;
+    let (crf, unary) =
+        batch_crf(&coarse_logits, weights, compatibility, &coarse_image, coarse_shape, &coarse_config, 0)?;
+    let q = interleaved_to_planar(&crf.marginals(&unary, config.iterations)?, l);
+    let pairwise = pairwise_energies(&coarse_logits, &q);
+    let mut corrected = upsample_subtract(&logits[b * l * n..(b + 1) * l * n], &pairwise, fine, coarse, factor);
+    match T::as_f32_mut(&mut corrected) {
+        Some(values) => matfusion_crf::softmax_planar(values, l),
+        None => {
+            let mut row = vec![T::default(); l];
+            for i in 0..n {
+                row.iter_mut().enumerate().for_each(|(c, v)| *v = corrected[c * n + i]);
+                T::softmax(&mut row);
+                row.iter().enumerate().for_each(|(c, &v)| corrected[c * n + i] = v);
+            }
+        }
+    }
+    Ok(corrected)
+}
+
+/// An image's size in pixels.
+#[derive(Debug, Clone, Copy)]
+struct Grid {
+    width: usize,
+    height: usize,
+}
+
+/// Planar `values` (channels × fine pixels) averaged over `factor`×`factor` cells (the last row and column of
+/// cells average the pixels they cover).
+fn cell_means<T: Real>(values: &[T], fine: Grid, coarse: Grid, factor: usize) -> Vec<T> {
+    use rayon::prelude::*;
+    let (n, m) = (fine.width * fine.height, coarse.width * coarse.height);
+    let cell_of: Vec<usize> = (0..fine.width).map(|x| x / factor).collect();
+    let columns_in = |cx: usize| (((cx + 1) * factor).min(fine.width) - cx * factor) as f64;
+    let mut out = vec![T::ZERO; values.len() / n * m];
+    out.par_chunks_mut(m).zip(values.par_chunks(n)).for_each(|(cells, plane)| {
+        for (cy, row) in cells.chunks_exact_mut(coarse.width).enumerate() {
+            let ys = cy * factor..((cy + 1) * factor).min(fine.height);
+            let rows = ys.len() as f64;
+            for y in ys {
+                for (&cx, &v) in cell_of.iter().zip(&plane[y * fine.width..(y + 1) * fine.width]) {
+                    row[cx] += v;
+                }
+            }
+            for (cx, cell) in row.iter_mut().enumerate() {
+                *cell = *cell * T::from_f64(1.0 / (rows * columns_in(cx)));
+            }
+        }
+    });
+    out
+}
+
+/// `P = logits − ln Q` per class and cell (planar). ln Q of a class the CRF ruled out can be −∞: a floor at the
+/// smallest normal f32 keeps the interpolation finite.
+fn pairwise_energies<T: Real>(logits: &[T], q: &[T]) -> Vec<T> {
+    let floor = f32::MIN_POSITIVE;
+    let mut out = vec![T::ZERO; logits.len()];
+    match (T::as_f32(logits), T::as_f32(q), T::as_f32_mut(&mut out)) {
+        (Some(z), Some(p), Some(values)) => {
+            // Eight at a time: one ln per class and cell (440 k at 160×120) is most of this step.
+            let (z_whole, z_tail) = z.as_chunks::<8>();
+            let (p_whole, p_tail) = p.as_chunks::<8>();
+            let (o_whole, o_tail) = values.as_chunks_mut::<8>();
+            for ((o, zv), pv) in o_whole.iter_mut().zip(z_whole).zip(p_whole) {
+                let ln = wide::f32x8::new(*pv).max(wide::f32x8::splat(floor)).ln();
+                *o = (wide::f32x8::new(*zv) - ln).to_array();
+            }
+            for ((o, &zv), &pv) in o_tail.iter_mut().zip(z_tail).zip(p_tail) {
+                *o = zv - pv.max(floor).ln();
+            }
+        }
+        _ => {
+            for ((o, &z), &p) in out.iter_mut().zip(logits).zip(q) {
+                *o = T::from_f64(z.to_f64() - p.to_f64().max(floor as f64).ln());
+            }
+        }
+    }
+    out
+}
+
+/// `logits − P↑`: the coarse planar energies `pairwise` interpolated bilinearly at every fine pixel (cell centres
+/// at `(k + ½) factor − ½`, clamped at the borders) and subtracted from the fine planar logits; classes in parallel.
+fn upsample_subtract<T: Real>(logits: &[T], pairwise: &[T], fine: Grid, coarse: Grid, factor: usize) -> Vec<T> {
+    use rayon::prelude::*;
+    let (n, m) = (fine.width * fine.height, coarse.width * coarse.height);
+    let taps = |pixel: usize, cells: usize| {
+        let u = ((pixel as f64 + 0.5) / factor as f64 - 0.5).clamp(0.0, (cells - 1) as f64);
+        let k = (u.floor() as usize).min(cells - 1);
+        (k, (k + 1).min(cells - 1), T::from_f64(u - k as f64))
+    };
+    let columns: Vec<(usize, usize, T)> = (0..fine.width).map(|x| taps(x, coarse.width)).collect();
+    let mut out = vec![T::ZERO; logits.len()];
+    out.par_chunks_mut(n).zip(logits.par_chunks(n)).zip(pairwise.par_chunks(m)).for_each(
+        |((result, plane), energies)| {
+            let mut top = vec![T::ZERO; coarse.width];
+            for y in 0..fine.height {
+                let (r0, r1, ty) = taps(y, coarse.height);
+                let (above, below) =
+                    (&energies[r0 * coarse.width..][..coarse.width], &energies[r1 * coarse.width..][..coarse.width]);
+                // The row's vertical interpolation once per cell, then along the row.
+                for ((t, &a), &b) in top.iter_mut().zip(above).zip(below) {
+                    *t = a + ty * (b - a);
+                }
+                let fine_row = y * fine.width..(y + 1) * fine.width;
+                for ((r, &z), &(c0, c1, tx)) in result[fine_row.clone()].iter_mut().zip(&plane[fine_row]).zip(&columns)
+                {
+                    *r = z - (top[c0] + tx * (top[c1] - top[c0]));
+                }
+            }
+        },
+    );
+    out
 }
 
 /// The CRF of batch item `b` (its image's kernels, the layer's matrices) and its pixel-major energies `−logits`,
@@ -177,4 +324,22 @@ pub fn backward_host<T: Real>(forward: &HostForward<T>, grad_q: &[T]) -> HostGra
     }
     let back = |v: Vec<f64>| v.into_iter().map(T::from_f64).collect();
     HostGradients { logits, weights: back(weights), compatibility: back(compatibility) }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn cells_average_what_they_cover_and_energies_interpolate_between_cell_centres() {
+        // A 5×3 ramp v = x + 10 y in cells of 2×2: the last column and row of cells are partial.
+        let (fine, coarse) = (Grid { width: 5, height: 3 }, Grid { width: 3, height: 2 });
+        let ramp: Vec<f64> = (0..15).map(|i| (i % 5) as f64 + 10.0 * (i / 5) as f64).collect();
+        assert_eq!(cell_means(&ramp, fine, coarse, 2), vec![5.5, 7.5, 9.0, 20.5, 22.5, 24.0]);
+        // P = column index of the cell: between centres it is linear in x, past the outer centres it is held.
+        let pairwise: Vec<f64> = (0..6).map(|k| (k % 3) as f64).collect();
+        let corrected = upsample_subtract(&[0.0f64; 15], &pairwise, fine, coarse, 2);
+        assert_eq!(&corrected[..5], &[0.0, -0.25, -0.75, -1.25, -1.75]);
+        assert_eq!(&corrected[10..], &corrected[..5]);
+    }
 }

@@ -99,6 +99,16 @@ impl SegmentationNet {
         SegmentationNet { network: self.network.clone(), crf }
     }
 
+    /// The same net with its CRF-RNN's mean field on a grid `factor` times coarser at inference
+    /// ([`CrfRnnConfig::subsample`]; 1: as trained). No effect without the layer.
+    pub fn with_crf_subsample(&self, factor: usize) -> Self {
+        let mut net = self.clone();
+        if let Some(crf) = net.crf.as_mut() {
+            crf.config.subsample = factor.max(1);
+        }
+        net
+    }
+
     /// The CRF-RNN's marginals when the net has the layer, else the network's raw scores, for RGB `image`
     /// [B, 3, H, W] (0–255); the CRF runs at the input's resolution.
     fn forward(&self, image: Tensor<4>, normalisation: InputNormalisation) -> Result<NetOutput, SegmentError> {

@@ -32,6 +32,7 @@ fn backward_matches_finite_differences_in_f64() {
     let config = CrfRnnConfig {
         crf: DenseCrfConfig { sxy_gauss: 2.0, sxy_bilateral: 4.0, srgb: 30.0, ..CrfRnnConfig::default().crf },
         iterations: 5,
+        subsample: 1,
     };
     let loss = |lg: Tensor<4>, wt: Tensor<3>, cp: Tensor<2>| -> Tensor<1> {
         let q = crf_rnn(lg, wt, cp, tensor(&image, [b, 3, h, w], &device), config.clone()).unwrap();
@@ -124,4 +125,49 @@ fn potts_initialised_layer_equals_dense_crf_inference() {
 
 fn logits_for_nan(l: usize, h: usize, w: usize) -> Vec<f32> {
     vec![0.5; l * h * w]
+}
+
+#[test]
+fn a_coarse_grid_mean_field_recovers_regions_and_follows_the_full_one() {
+    // Two colour regions split by a slanted edge, noisy logits favouring the true region's class by 1, an odd
+    // size (partial cells at the right and bottom).
+    let device = Device::flex();
+    let (l, h, w) = (3usize, 23usize, 37usize);
+    let truth: Vec<usize> = (0..h * w).map(|i| usize::from(i % w > w / 3 + (i / w) / 2)).collect();
+    let image: Vec<f32> = (0..3)
+        .flat_map(|c| truth.iter().map(move |&t| if t == 1 { 190.0 - 10.0 * c as f32 } else { 50.0 + 15.0 * c as f32 }))
+        .collect();
+    let noise = matfusion_crf::testing::uniform_f32(7, l * h * w);
+    let logits: Vec<f32> =
+        (0..l * h * w).map(|k| 3.0 * noise[k] - 1.5 + f32::from(truth[k % (h * w)] == k / (h * w))).collect();
+    let labels = |q: &[f32]| -> Vec<usize> {
+        (0..h * w).map(|i| (0..l).max_by(|&a, &b| q[a * h * w + i].total_cmp(&q[b * h * w + i])).unwrap()).collect()
+    };
+    let accuracy = |found: &[usize]| found.iter().zip(&truth).filter(|(a, b)| a == b).count() as f64 / (h * w) as f64;
+    let crf = |subsample: usize| -> Vec<f32> {
+        let config = CrfRnnConfig {
+            crf: DenseCrfConfig { sxy_gauss: 3.0, sxy_bilateral: 20.0, srgb: 20.0, ..CrfRnnConfig::default().crf },
+            subsample,
+            ..CrfRnnConfig::default()
+        };
+        let layer = CrfRnn::new(l, config, &device);
+        let q = layer
+            .forward(
+                Tensor::from_data(TensorData::new(logits.clone(), [1, l, h, w]), &device),
+                Tensor::from_data(TensorData::new(image.clone(), [1, 3, h, w]), &device),
+            )
+            .unwrap();
+        q.into_data().try_into_vec::<f32>().unwrap()
+    };
+    let (full, coarse) = (crf(1), crf(2));
+    for i in 0..h * w {
+        let sum: f32 = (0..l).map(|c| coarse[c * h * w + i]).sum();
+        assert!((sum - 1.0).abs() < 1e-5, "pixel {i}: probabilities sum to {sum}");
+    }
+    let unary = accuracy(&labels(&logits));
+    let (full_labels, coarse_labels) = (labels(&full), labels(&coarse));
+    let agreement = full_labels.iter().zip(&coarse_labels).filter(|(a, b)| a == b).count() as f64 / (h * w) as f64;
+    assert!(unary < 0.85, "the logits alone must be visibly wrong: {unary}");
+    assert!(accuracy(&coarse_labels) > 0.97, "coarse grid {} vs logits {unary}", accuracy(&coarse_labels));
+    assert!(agreement > 0.95, "coarse and full grids agree on {agreement} of the pixels");
 }

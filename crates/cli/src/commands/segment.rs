@@ -22,6 +22,10 @@ pub struct ModelArgs {
     /// Network input size: 224 (224×224), 320 (320×240) or 500 (500×500); default: the model's.
     #[arg(long)]
     pub(crate) size: Option<u32>,
+    /// CRF-RNN mean field on a grid N times coarser per axis, its energies applied back at full resolution
+    /// (1 = as trained); default: 2 for the keyframes of `run`, `map` and `demo`, 1 for `segment` and `classify`.
+    #[arg(long, value_name = "N")]
+    pub(crate) crf_subsample: Option<usize>,
 }
 
 impl ModelArgs {
@@ -36,14 +40,29 @@ impl ModelArgs {
         })
     }
 
+    /// `--crf-subsample`, checked.
+    fn crf_subsample(&self) -> Result<Option<usize>> {
+        match self.crf_subsample {
+            Some(n) if !(1..=8).contains(&n) => bail!("--crf-subsample {n}: expected 1 to 8"),
+            other => Ok(other),
+        }
+    }
+
     fn load(&self) -> Result<(SegmentationModel, Option<[u32; 2]>)> {
         let size = self.input_size()?;
-        Ok((SegmentationModel::load(&self.model, &Device::flex())?, size))
+        let mut model = SegmentationModel::load(&self.model, &Device::flex())?;
+        if let Some(factor) = self.crf_subsample()? {
+            model.net = model.net.with_crf_subsample(factor);
+        }
+        Ok((model, size))
     }
 
     /// The keyframe segmenter of `run`, `map` and `demo`.
     pub(crate) fn segmenter(&self) -> Result<NetworkSegmenter> {
         let mut segmenter = NetworkSegmenter::load(&self.model)?;
+        if let Some(factor) = self.crf_subsample()? {
+            segmenter = segmenter.with_crf_subsample(factor);
+        }
         segmenter.input_size = self.input_size()?;
         segmenter.crf_iterations = self.crf_iters;
         Ok(segmenter)
