@@ -34,6 +34,21 @@ pub struct SegmentationConfig {
     pub min_interval_s: f64,
 }
 
+/// How the map follows the pose graph.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct MappingConfig {
+    /// The map moves to corrected poses at most once per this many seconds, when no keyframe waits; the final
+    /// poses are always applied at the end. 0 = after every burst of loop closures.
+    pub correction_interval_s: f64,
+}
+
+impl Default for MappingConfig {
+    fn default() -> Self {
+        MappingConfig { correction_interval_s: 1.0 }
+    }
+}
+
 /// Everything a run is configured by.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Default)]
 #[serde(default, deny_unknown_fields)]
@@ -42,6 +57,8 @@ pub struct PipelineConfig {
     pub queues: QueueConfig,
     /// Keyframe segmentation.
     pub segmentation: SegmentationConfig,
+    /// Re-integration after loop closures.
+    pub mapping: MappingConfig,
     /// Tracker.
     pub slam: SlamConfig,
     /// Map.
@@ -57,6 +74,10 @@ impl PipelineConfig {
         let interval = self.segmentation.min_interval_s;
         if !(interval.is_finite() && interval >= 0.0) {
             return Err(Error::Invalid(format!("pipeline config: segmentation.min_interval_s = {interval}")));
+        }
+        let correction = self.mapping.correction_interval_s;
+        if !(correction.is_finite() && correction >= 0.0) {
+            return Err(Error::Invalid(format!("pipeline config: mapping.correction_interval_s = {correction}")));
         }
         self.slam.validate().map_err(|e| Error::Invalid(format!("pipeline config: slam: {e}")))?;
         self.map.validate()

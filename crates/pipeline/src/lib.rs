@@ -13,7 +13,7 @@ pub mod rerun_log;
 pub mod run;
 pub mod segmenter;
 
-pub use config::{PipelineConfig, QueueConfig, SegmentationConfig};
+pub use config::{MappingConfig, PipelineConfig, QueueConfig, SegmentationConfig};
 pub use output::write_run;
 pub use report::write_run_report;
 #[cfg(feature = "rerun")]

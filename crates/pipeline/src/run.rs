@@ -5,7 +5,7 @@
 
 use std::collections::HashMap;
 use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
-use std::sync::mpsc::{sync_channel, Receiver, SyncSender, TrySendError};
+use std::sync::mpsc::{sync_channel, Receiver, RecvTimeoutError, SyncSender, TrySendError};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
@@ -191,7 +191,8 @@ pub fn run(
                 segment_keyframes(segmenter, min_interval_s, not_segmented, job_rx, segment_map_tx, prediction_tx)
             })
         });
-        let mapper = scope.spawn(move || in_own_pool("map", || map_keyframes(map, map_rx)));
+        let correction_interval_s = config.mapping.correction_interval_s;
+        let mapper = scope.spawn(move || in_own_pool("map", || map_keyframes(map, map_rx, correction_interval_s)));
 
         'frames: for (index, frame, read_s) in frame_rx {
             // Dropped frames never reach this loop, so every index up to this one has been handled.
@@ -394,14 +395,41 @@ fn segment_keyframes(
 }
 
 /// The mapping worker: integrates keyframes with their latest known poses and re-integrates moved ones.
-fn map_keyframes(mut map: SemanticMap, messages: Receiver<MapperMessage>) -> Result<MapperOutcome> {
+///
+/// Keyframes come first. A pose correction is held until the queue is empty and at least `correction_interval_s`
+/// have passed since the map last moved; the corrections that arrive meanwhile supersede it (each holds the pose of
+/// every keyframe made so far), so the map moves once, to the last. The last correction, with the final poses, is
+/// always applied. Loop closures come in bursts, and each re-integration removes and adds every keyframe it moves.
+fn map_keyframes(
+    mut map: SemanticMap,
+    messages: Receiver<MapperMessage>,
+    correction_interval_s: f64,
+) -> Result<MapperOutcome> {
     let mut latest: HashMap<usize, Pose> = HashMap::new();
     let (mut labelled, mut reintegrated, mut reintegration_seconds) = (0, 0, 0.0);
     let mut mapping_seconds = Vec::new();
-    let mut next = messages.recv().ok();
-    while let Some(message) = next.take() {
+    let mut pending = false;
+    let mut last_moved: Option<Instant> = None;
+    let interval = Duration::try_from_secs_f64(correction_interval_s.max(0.0)).unwrap_or(Duration::MAX);
+    loop {
+        let wait = last_moved.map_or(Duration::ZERO, |t| interval.saturating_sub(t.elapsed()));
+        let message = if !pending {
+            messages.recv().ok()
+        } else {
+            match messages.recv_timeout(wait) {
+                Ok(message) => Some(message),
+                Err(RecvTimeoutError::Timeout) => {
+                    let start = Instant::now();
+                    reintegrated += map.update_poses(|id| latest.get(&id).copied())?.reintegrated;
+                    reintegration_seconds += start.elapsed().as_secs_f64();
+                    (pending, last_moved) = (false, Some(Instant::now()));
+                    continue;
+                }
+                Err(RecvTimeoutError::Disconnected) => None,
+            }
+        };
         match message {
-            MapperMessage::Keyframe(job, probabilities) => {
+            Some(MapperMessage::Keyframe(job, probabilities)) => {
                 let start = Instant::now();
                 let pose = latest.get(&job.id).copied().unwrap_or(job.world_from_camera);
                 let frame = &job.frame;
@@ -416,29 +444,17 @@ fn map_keyframes(mut map: SemanticMap, messages: Receiver<MapperMessage>) -> Res
                 labelled += probabilities.is_some() as usize;
                 mapping_seconds.push(start.elapsed().as_secs_f64());
             }
-            MapperMessage::Corrections(poses) => {
-                let start = Instant::now();
+            Some(MapperMessage::Corrections(poses)) => {
                 latest.extend(poses);
-                // Each correction holds the pose of every keyframe made so far, so corrections queued right behind
-                // this one supersede it: the map moves once, to the last of them (loop closures come in bursts
-                // while the mapper integrates a keyframe, and every correction re-integrated the keyframes it moved).
-                loop {
-                    match messages.try_recv() {
-                        Ok(MapperMessage::Corrections(later)) => latest.extend(later),
-                        Ok(other) => {
-                            next = Some(other);
-                            break;
-                        }
-                        Err(_) => break,
-                    }
-                }
-                reintegrated += map.update_poses(|id| latest.get(&id).copied())?.reintegrated;
-                reintegration_seconds += start.elapsed().as_secs_f64();
+                pending = true;
             }
+            None => break,
         }
-        if next.is_none() {
-            next = messages.recv().ok();
-        }
+    }
+    if pending {
+        let start = Instant::now();
+        reintegrated += map.update_poses(|id| latest.get(&id).copied())?.reintegrated;
+        reintegration_seconds += start.elapsed().as_secs_f64();
     }
     Ok(MapperOutcome { map, labelled, reintegrated, mapping_seconds, reintegration_seconds })
 }
@@ -501,7 +517,7 @@ mod tests {
         tx.send(MapperMessage::Corrections(vec![(4, at(0.05))])).unwrap();
         tx.send(MapperMessage::Corrections(vec![(4, at(0.10))])).unwrap();
         drop(tx);
-        let outcome = map_keyframes(SemanticMap::new(MapConfig::default(), NUM_MATERIALS).unwrap(), rx).unwrap();
+        let outcome = map_keyframes(SemanticMap::new(MapConfig::default(), NUM_MATERIALS).unwrap(), rx, 0.0).unwrap();
         assert_eq!(outcome.reintegrated, 1);
         let moved = outcome.map.keyframes()[0].world_from_camera;
         assert!((moved.translation.vector.x - 0.10).abs() < 1e-12, "{moved:?}");

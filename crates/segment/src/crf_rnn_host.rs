@@ -106,7 +106,8 @@ pub fn forward_host<T: Real>(
 }
 
 /// [`forward_host`] without the state for a backward pass (inference): only the last two marginals are kept, not
-/// all `iterations + 1` of them (42 MB at 320×240 and T = 5).
+/// all `iterations + 1` of them (42 MB at 320×240 and T = 5). With `config.subsample` above 1 the mean field runs
+/// on the coarser grid of [`CrfRnnConfig::subsample`].
 pub fn marginals_host<T: Real>(
     logits: &[T],
     weights: &[T],
