@@ -123,7 +123,7 @@ pub fn marginals_host<T: Real>(
             let (crf, unary) = batch_crf(logits, weights, compatibility, image, shape, config, b)?;
             out.extend(interleaved_to_planar(&crf.marginals(&unary, config.iterations)?, shape.classes));
         } else {
-            out.extend(subsampled_marginals(logits, weights, compatibility, image, shape, config, b, factor)?);
+            out.extend(subsampled_marginals(logits, weights, compatibility, image, shape, config, b)?);
         }
     }
     Ok(out)
@@ -132,9 +132,9 @@ pub fn marginals_host<T: Real>(
 /// Batch item b's marginals with the mean field on a grid `factor` times coarser: there
 /// `Q_c = softmax(logits_c − P)` after T steps, so `P = logits_c − ln Q_c` (up to a per-cell constant, which a
 /// softmax ignores) is the pairwise energy the CRF settled on. Interpolated bilinearly back to every pixel, it
-/// corrects the full-resolution logits: `Q = softmax(logits − P↑)`. The network's own detail stays, and the CRF
-/// costs about `factor²` times less (two lattices of a quarter of the points at 2).
-#[allow(clippy::too_many_arguments)]
+/// corrects the full-resolution logits: `Q = softmax(logits − P↑)`. The network's own detail stays. Splats, slices
+/// and per-pixel updates run on `factor²` times fewer pixels; the lattices keep about as many points (their cells
+/// are as large in the image as before).
 fn subsampled_marginals<T: Real>(
     logits: &[T],
     weights: &[T],
@@ -143,8 +143,8 @@ fn subsampled_marginals<T: Real>(
     shape: BatchShape,
     config: &CrfRnnConfig,
     b: usize,
-    factor: usize,
 ) -> Result<Vec<T>, SegmentError> {
+    let factor = config.subsample.max(1);
     let (l, n) = (shape.classes, shape.pixels());
     let fine = Grid { width: shape.width, height: shape.height };
     let coarse = Grid { width: shape.width.div_ceil(factor), height: shape.height.div_ceil(factor) };
