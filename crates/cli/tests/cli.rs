@@ -570,6 +570,18 @@ fn segment_and_classify_with_the_built_in_model() {
     assert_one_line_error(&matfusion(&["classify", "/no/such.png"]), "/no/such.png");
     assert_one_line_error(&matfusion(&["classify", image_s, "--model", "/no/model.safetensors"]), "/no/model.toml");
     assert_one_line_error(&matfusion(&["classify", image_s, "--size", "123"]), "--size 123");
+
+    // The CRF-RNN on a coarser grid: labels of the image's size; a factor outside 1–8 is refused.
+    let coarse = dir.path().join("seg_coarse");
+    let coarse_s = coarse.to_str().unwrap();
+    let run = matfusion(&["segment", image_s, "--out", coarse_s, "--crf-subsample", "2"]);
+    assert!(run.status.success(), "{}", String::from_utf8_lossy(&run.stderr));
+    let labels = matfusion_io::labels::read_label_png(&coarse.join(format!("{stem}.png"))).unwrap();
+    assert_eq!((labels.width(), labels.height()), (160, 120));
+    assert_one_line_error(
+        &matfusion(&["segment", image_s, "--out", coarse_s, "--crf-subsample", "0"]),
+        "--crf-subsample 0",
+    );
 }
 
 /// `report.html` is self-contained (no URL of any kind outside inline data) and, when Chromium is installed (CI
