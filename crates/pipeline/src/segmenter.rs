@@ -61,7 +61,8 @@ pub struct NetworkSegmenter {
 pub const RUN_CRF_SUBSAMPLE: usize = 2;
 
 impl NetworkSegmenter {
-    /// Loads `default` or a `.safetensors` model; its classes must be the 23 materials in matfusion's order.
+    /// Loads `default` or a `.safetensors` model; its classes must be the 23 materials in matfusion's order. Its
+    /// CRF-RNN runs on the grid of [`RUN_CRF_SUBSAMPLE`]; [`NetworkSegmenter::with_crf_subsample`] changes that.
     pub fn load(spec: &str) -> Result<Self> {
         let device = burn::tensor::Device::flex();
         let model = matfusion_segment::SegmentationModel::load(spec, &device)
