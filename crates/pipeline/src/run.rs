@@ -411,6 +411,13 @@ fn map_keyframes(
     let mut pending = false;
     let mut last_moved: Option<Instant> = None;
     let interval = Duration::try_from_secs_f64(correction_interval_s.max(0.0)).unwrap_or(Duration::MAX);
+    // Re-integrates the keyframes the latest poses moved, counting them and the time it takes.
+    let mut move_to_latest = |map: &mut SemanticMap, latest: &HashMap<usize, Pose>| -> Result<()> {
+        let start = Instant::now();
+        reintegrated += map.update_poses(|id| latest.get(&id).copied())?.reintegrated;
+        reintegration_seconds += start.elapsed().as_secs_f64();
+        Ok(())
+    };
     loop {
         let wait = last_moved.map_or(Duration::ZERO, |t| interval.saturating_sub(t.elapsed()));
         let message = if !pending {
@@ -419,9 +426,7 @@ fn map_keyframes(
             match messages.recv_timeout(wait) {
                 Ok(message) => Some(message),
                 Err(RecvTimeoutError::Timeout) => {
-                    let start = Instant::now();
-                    reintegrated += map.update_poses(|id| latest.get(&id).copied())?.reintegrated;
-                    reintegration_seconds += start.elapsed().as_secs_f64();
+                    move_to_latest(&mut map, &latest)?;
                     (pending, last_moved) = (false, Some(Instant::now()));
                     continue;
                 }
@@ -452,9 +457,7 @@ fn map_keyframes(
         }
     }
     if pending {
-        let start = Instant::now();
-        reintegrated += map.update_poses(|id| latest.get(&id).copied())?.reintegrated;
-        reintegration_seconds += start.elapsed().as_secs_f64();
+        move_to_latest(&mut map, &latest)?;
     }
     Ok(MapperOutcome { map, labelled, reintegrated, mapping_seconds, reintegration_seconds })
 }
