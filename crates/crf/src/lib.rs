@@ -229,6 +229,12 @@ pub fn softmax_planar(values: &mut [f32], classes: usize) {
     plane_blocks(values, classes).into_par_iter().for_each(|mut planes| simd::softmax_planes(&mut planes));
 }
 
+/// Softmax over the classes of `planes` (one equally long slice per class, pixel k at index k of each), in place
+/// on the calling thread: [`softmax_planar`]'s kernel for a caller that splits the image itself.
+pub fn softmax_across_planes(planes: &mut [&mut [f32]]) {
+    simd::softmax_planes(planes);
+}
+
 /// Mean-field inference on planar energies `unary` (L × n, −log p): returns Q planar (L × n) and the argmax labels.
 pub fn infer(crf: &DenseCrf, unary_planar: &[f32], iterations: usize) -> Result<(Vec<f32>, Vec<i32>), CrfError> {
     crf.infer_planar(unary_planar, iterations)

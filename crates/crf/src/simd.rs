@@ -10,22 +10,29 @@ const LANES: usize = 8;
 /// Loads `values[start..]` (fewer than eight: the rest is `fill`) into one vector.
 #[inline(always)]
 fn load(values: &[f32], start: usize, fill: f32) -> f32x8 {
-    let end = (start + LANES).min(values.len());
-    if end - start == LANES {
-        let block: [f32; LANES] = std::array::from_fn(|k| values[start + k]);
-        f32x8::new(block)
-    } else {
-        let mut block = [fill; LANES];
-        block[..end - start].copy_from_slice(&values[start..end]);
-        f32x8::new(block)
+    // A whole block as one fixed-size array: the indexed form was eight bounds-checked scalar loads.
+    if let Some(block) = values.get(start..).and_then(|rest| rest.first_chunk::<LANES>()) {
+        return f32x8::new(*block);
     }
+    let mut block = [fill; LANES];
+    let rest = &values[start.min(values.len())..];
+    block[..rest.len()].copy_from_slice(rest);
+    f32x8::new(block)
 }
 
 /// Stores the first `values.len() − start` lanes (at most eight) of `v` at `values[start..]`.
 #[inline(always)]
 fn store(values: &mut [f32], start: usize, v: f32x8) {
-    let end = (start + LANES).min(values.len());
-    values[start..end].copy_from_slice(&v.to_array()[..end - start]);
+    // A whole block as one vector store: a copy of run-time length was a call to memcpy per vector.
+    let len = values.len();
+    let rest = &mut values[start.min(len)..];
+    match rest.first_chunk_mut::<LANES>() {
+        Some(block) => *block = v.to_array(),
+        None => {
+            let kept = rest.len();
+            rest.copy_from_slice(&v.to_array()[..kept]);
+        }
+    }
 }
 
 /// e^x for x ≤ 0, lane by lane: the range reduction and polynomial of the scalar

@@ -286,7 +286,10 @@ pub fn crf_rnn(
         )));
     }
     config.crf.validate()?;
-    let finite = |t: Tensor<1>| t.is_finite().all().into_scalar::<bool>();
+    // x · 0 is 0 for every finite x and NaN for ±∞ and NaN, so the sum is 0 exactly when all are finite: one
+    // elementwise pass and a sum, where `is_finite().all()` made and reduced a boolean tensor (2–3 ms for the
+    // logits at 320×240).
+    let finite = |t: Tensor<1>| t.mul_scalar(0.0).sum().into_scalar::<f32>() == 0.0;
     if !finite(logits.clone().flatten(0, 3))
         || !finite(weights.clone().flatten(0, 2))
         || !finite(compatibility.clone().flatten(0, 1))

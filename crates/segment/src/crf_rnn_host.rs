@@ -158,19 +158,7 @@ fn subsampled_marginals<T: Real>(
         batch_crf(&coarse_logits, weights, compatibility, &coarse_image, coarse_shape, &coarse_config, 0)?;
     let q = interleaved_to_planar(&crf.marginals(&unary, config.iterations)?, l);
     let pairwise = pairwise_energies(&coarse_logits, &q);
-    let mut corrected = upsample_subtract(&logits[b * l * n..(b + 1) * l * n], &pairwise, fine, coarse, factor);
-    match T::as_f32_mut(&mut corrected) {
-        Some(values) => matfusion_crf::softmax_planar(values, l),
-        None => {
-            let mut row = vec![T::default(); l];
-            for i in 0..n {
-                row.iter_mut().enumerate().for_each(|(c, v)| *v = corrected[c * n + i]);
-                T::softmax(&mut row);
-                row.iter().enumerate().for_each(|(c, &v)| corrected[c * n + i] = v);
-            }
-        }
-    }
-    Ok(corrected)
+    Ok(corrected_marginals(&logits[b * l * n..(b + 1) * l * n], &pairwise, fine, coarse, factor))
 }
 
 /// An image's size in pixels.
@@ -185,20 +173,23 @@ struct Grid {
 fn cell_means<T: Real>(values: &[T], fine: Grid, coarse: Grid, factor: usize) -> Vec<T> {
     use rayon::prelude::*;
     let (n, m) = (fine.width * fine.height, coarse.width * coarse.height);
-    let cell_of: Vec<usize> = (0..fine.width).map(|x| x / factor).collect();
     let columns_in = |cx: usize| (((cx + 1) * factor).min(fine.width) - cx * factor) as f64;
     let mut out = vec![T::ZERO; values.len() / n * m];
     out.par_chunks_mut(m).zip(values.par_chunks(n)).for_each(|(cells, plane)| {
+        let mut column_sums = vec![T::ZERO; fine.width];
         for (cy, row) in cells.chunks_exact_mut(coarse.width).enumerate() {
             let ys = cy * factor..((cy + 1) * factor).min(fine.height);
             let rows = ys.len() as f64;
+            // The cell row's fine rows summed first (contiguous, vectorised), then each cell's columns.
+            column_sums.fill(T::ZERO);
             for y in ys {
-                for (&cx, &v) in cell_of.iter().zip(&plane[y * fine.width..(y + 1) * fine.width]) {
-                    row[cx] += v;
+                for (s, &v) in column_sums.iter_mut().zip(&plane[y * fine.width..(y + 1) * fine.width]) {
+                    *s += v;
                 }
             }
-            for (cx, cell) in row.iter_mut().enumerate() {
-                *cell = *cell * T::from_f64(1.0 / (rows * columns_in(cx)));
+            for (cx, (cell, sums)) in row.iter_mut().zip(column_sums.chunks(factor)).enumerate() {
+                let total = sums.iter().fold(T::ZERO, |a, &v| a + v);
+                *cell = total * T::from_f64(1.0 / (rows * columns_in(cx)));
             }
         }
     });
@@ -233,9 +224,15 @@ fn pairwise_energies<T: Real>(logits: &[T], q: &[T]) -> Vec<T> {
     out
 }
 
-/// `logits − P↑`: the coarse planar energies `pairwise` interpolated bilinearly at every fine pixel (cell centres
-/// at `(k + ½) factor − ½`, clamped at the borders) and subtracted from the fine planar logits; classes in parallel.
-fn upsample_subtract<T: Real>(logits: &[T], pairwise: &[T], fine: Grid, coarse: Grid, factor: usize) -> Vec<T> {
+/// Fine pixels per band of [`corrected_marginals`]: a band's values for all classes (23 × 2048 f32, 188 kB) stay in
+/// the L2 cache between the interpolation and the softmax.
+const BAND_PIXELS: usize = 2048;
+
+/// `softmax(logits − P↑)` over the classes, planar: the coarse planar energies `pairwise` interpolated bilinearly at
+/// every fine pixel (cell centres at `(k + ½) factor − ½`, held past the outer ones) and subtracted from the fine
+/// planar logits. In bands of whole rows, in parallel, each band normalised while its values are in cache (one pass
+/// over the output instead of one to correct and one to normalise).
+fn corrected_marginals<T: Real>(logits: &[T], pairwise: &[T], fine: Grid, coarse: Grid, factor: usize) -> Vec<T> {
     use rayon::prelude::*;
     let (n, m) = (fine.width * fine.height, coarse.width * coarse.height);
     let taps = |pixel: usize, cells: usize| {
@@ -244,27 +241,49 @@ fn upsample_subtract<T: Real>(logits: &[T], pairwise: &[T], fine: Grid, coarse: 
         (k, (k + 1).min(cells - 1), T::from_f64(u - k as f64))
     };
     let columns: Vec<(usize, usize, T)> = (0..fine.width).map(|x| taps(x, coarse.width)).collect();
+    let band_rows = (BAND_PIXELS / fine.width).max(1);
+    let band = band_rows * fine.width;
     let mut out = vec![T::ZERO; logits.len()];
-    out.par_chunks_mut(n).zip(logits.par_chunks(n)).zip(pairwise.par_chunks(m)).for_each(
-        |((result, plane), energies)| {
-            let mut top = vec![T::ZERO; coarse.width];
-            for y in 0..fine.height {
+    let mut bands: Vec<Vec<&mut [T]>> = (0..n.div_ceil(band)).map(|_| Vec::new()).collect();
+    for plane in out.chunks_mut(n) {
+        for (b, piece) in plane.chunks_mut(band).enumerate() {
+            bands[b].push(piece);
+        }
+    }
+    bands.into_par_iter().enumerate().for_each(|(b, mut planes)| {
+        let mut top = vec![T::ZERO; coarse.width];
+        for (c, piece) in planes.iter_mut().enumerate() {
+            let (plane, energies) = (&logits[c * n..(c + 1) * n], &pairwise[c * m..(c + 1) * m]);
+            for (row, y) in piece.chunks_exact_mut(fine.width).zip(b * band_rows..) {
                 let (r0, r1, ty) = taps(y, coarse.height);
-                let (above, below) =
-                    (&energies[r0 * coarse.width..][..coarse.width], &energies[r1 * coarse.width..][..coarse.width]);
+                let (above, below) = (&energies[r0 * coarse.width..], &energies[r1 * coarse.width..]);
                 // The row's vertical interpolation once per cell, then along the row.
                 for ((t, &a), &b) in top.iter_mut().zip(above).zip(below) {
                     *t = a + ty * (b - a);
                 }
-                let fine_row = y * fine.width..(y + 1) * fine.width;
-                for ((r, &z), &(c0, c1, tx)) in result[fine_row.clone()].iter_mut().zip(&plane[fine_row]).zip(&columns)
-                {
+                for ((r, &z), &(c0, c1, tx)) in row.iter_mut().zip(&plane[y * fine.width..]).zip(&columns) {
                     *r = z - (top[c0] + tx * (top[c1] - top[c0]));
                 }
             }
-        },
-    );
+        }
+        softmax_across(&mut planes);
+    });
     out
+}
+
+/// Softmax over the classes of equally long planar pieces, in place.
+fn softmax_across<T: Real>(planes: &mut [&mut [T]]) {
+    let as_f32: Option<Vec<&mut [f32]>> = planes.iter_mut().map(|p| T::as_f32_mut(p)).collect();
+    if let Some(mut planes) = as_f32 {
+        matfusion_crf::softmax_across_planes(&mut planes);
+        return;
+    }
+    let mut row = vec![T::ZERO; planes.len()];
+    for k in 0..planes.first().map_or(0, |p| p.len()) {
+        row.iter_mut().zip(planes.iter()).for_each(|(v, p)| *v = p[k]);
+        T::softmax(&mut row);
+        row.iter().zip(planes.iter_mut()).for_each(|(&v, p)| p[k] = v);
+    }
 }
 
 /// The CRF of batch item `b` (its image's kernels, the layer's matrices) and its pixel-major energies `−logits`,
@@ -337,10 +356,42 @@ mod tests {
         let (fine, coarse) = (Grid { width: 5, height: 3 }, Grid { width: 3, height: 2 });
         let ramp: Vec<f64> = (0..15).map(|i| (i % 5) as f64 + 10.0 * (i / 5) as f64).collect();
         assert_eq!(cell_means(&ramp, fine, coarse, 2), vec![5.5, 7.5, 9.0, 20.5, 22.5, 24.0]);
-        // P = column index of the cell: between centres it is linear in x, past the outer centres it is held.
-        let pairwise: Vec<f64> = (0..6).map(|k| (k % 3) as f64).collect();
-        let corrected = upsample_subtract(&[0.0f64; 15], &pairwise, fine, coarse, 2);
-        assert_eq!(&corrected[..5], &[0.0, -0.25, -0.75, -1.25, -1.75]);
-        assert_eq!(&corrected[10..], &corrected[..5]);
+        // Two classes, P = 0 for the first and the cell's column index for the second: ln(q₁ / q₀) = −P↑, which
+        // between cell centres is linear in x and past the outer centres is held.
+        let pairwise: Vec<f64> = (0..12).map(|k| if k < 6 { 0.0 } else { (k % 3) as f64 }).collect();
+        let q = corrected_marginals(&[0.0f64; 30], &pairwise, fine, coarse, 2);
+        let log_ratio: Vec<f64> = (0..15).map(|i| (q[15 + i] / q[i]).ln()).collect();
+        for (got, want) in log_ratio[..5].iter().zip([0.0, -0.25, -0.75, -1.25, -1.75]) {
+            assert!((got - want).abs() < 1e-12, "{got} vs {want}");
+        }
+        assert_eq!(&log_ratio[10..], &log_ratio[..5]);
+        assert!(q[..15].iter().zip(&q[15..]).all(|(a, b)| (a + b - 1.0).abs() < 1e-12));
+    }
+
+    #[test]
+    fn every_band_of_rows_interpolates_its_own_rows() {
+        // 70×61 pixels in cells of 3 (24×21, partial at the edges): several bands of rows. Energies linear in the
+        // cell's column and row interpolate to the same linear function of the pixel's position in cell units,
+        // held at the outer centres; ln(q₁ / q₀) = −P↑ there, at every pixel, in f32.
+        let (fine, coarse, factor) = (Grid { width: 70, height: 61 }, Grid { width: 24, height: 21 }, 3);
+        assert!(fine.width * fine.height > 2 * BAND_PIXELS);
+        let (a, b) = (0.5f32, -0.25f32);
+        let m = coarse.width * coarse.height;
+        let pairwise: Vec<f32> = (0..2 * m)
+            .map(
+                |k| if k < m { 0.0 } else { a * ((k - m) % coarse.width) as f32 + b * ((k - m) / coarse.width) as f32 },
+            )
+            .collect();
+        let q = corrected_marginals(&vec![0f32; 2 * fine.width * fine.height], &pairwise, fine, coarse, factor);
+        let cell =
+            |pixel: usize, cells: usize| ((pixel as f32 + 0.5) / factor as f32 - 0.5).clamp(0.0, (cells - 1) as f32);
+        for y in 0..fine.height {
+            for x in 0..fine.width {
+                let i = y * fine.width + x;
+                let want = -(a * cell(x, coarse.width) + b * cell(y, coarse.height));
+                let got = (q[fine.width * fine.height + i] / q[i]).ln();
+                assert!((got - want).abs() < 1e-4, "pixel ({x}, {y}): {got} vs {want}");
+            }
+        }
     }
 }

@@ -113,13 +113,15 @@ fn potts_initialised_layer_equals_dense_crf_inference() {
         Tensor::zeros([1, 3, h, w + 1], &device),
     );
     assert!(bad.is_err());
-    let mut with_nan = logits_for_nan(l, h, w);
-    with_nan[3] = f32::NAN;
-    let nan = layer.forward(
-        Tensor::from_data(TensorData::new(with_nan, [1, l, h, w]), &device),
-        Tensor::zeros([1, 3, h, w], &device),
-    );
-    assert!(nan.unwrap_err().to_string().contains("not finite"));
+    for bad_value in [f32::NAN, f32::INFINITY, f32::NEG_INFINITY] {
+        let mut with_bad = logits_for_nan(l, h, w);
+        with_bad[3] = bad_value;
+        let refused = layer.forward(
+            Tensor::from_data(TensorData::new(with_bad, [1, l, h, w]), &device),
+            Tensor::zeros([1, 3, h, w], &device),
+        );
+        assert!(refused.unwrap_err().to_string().contains("not finite"), "{bad_value}");
+    }
     let _ = planar_to_interleaved(&[0f32; 4], 2);
 }
 
