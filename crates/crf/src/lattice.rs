@@ -177,7 +177,11 @@ impl Lattice {
         // gives every lattice point the number of its first appearance in the whole set: the same numbering as one
         // sequential pass, whatever the piece count (deterministic), with one global insertion per point and piece
         // instead of one per vertex.
-        let pieces = (4 * rayon::current_num_threads()).clamp(1, n.div_ceil(4096));
+        let threads = rayon::current_num_threads().max(1);
+        let pieces = (4 * threads).clamp(1, n.div_ceil(4096));
+        // A multiple of the thread count where there are more pieces than threads: five on two threads (a 160×120
+        // image) left one thread three of them.
+        let pieces = if pieces > threads { pieces / threads * threads } else { pieces };
         let piece = n.div_ceil(pieces);
         let local_keys: Vec<Vec<Key<W>>> = vertex
             .par_chunks_mut(piece * v)

@@ -117,14 +117,21 @@ pub fn marginals_host<T: Real>(
     config: &CrfRnnConfig,
 ) -> Result<Vec<T>, SegmentError> {
     let factor = config.subsample.max(1);
-    let mut out = Vec::with_capacity(logits.len());
-    for b in 0..shape.batch {
+    let item = |b: usize| -> Result<Vec<T>, SegmentError> {
         if factor == 1 {
             let (crf, unary) = batch_crf(logits, weights, compatibility, image, shape, config, b)?;
-            out.extend(interleaved_to_planar(&crf.marginals(&unary, config.iterations)?, shape.classes));
+            Ok(interleaved_to_planar(&crf.marginals(&unary, config.iterations)?, shape.classes))
         } else {
-            out.extend(subsampled_marginals(logits, weights, compatibility, image, shape, config, b)?);
+            subsampled_marginals(logits, weights, compatibility, image, shape, config, b)
         }
+    };
+    // One image (a camera frame) is returned as computed, without a copy into a batch buffer.
+    if shape.batch == 1 {
+        return item(0);
+    }
+    let mut out = Vec::with_capacity(logits.len());
+    for b in 0..shape.batch {
+        out.extend(item(b)?);
     }
     Ok(out)
 }
