@@ -194,7 +194,7 @@ pub fn planar_to_interleaved<T: Copy + Default + Send + Sync>(planar: &[T], clas
 pub fn interleaved_to_planar<T: Copy + Default + Send + Sync>(interleaved: &[T], classes: usize) -> Vec<T> {
     let l = classes.max(1);
     let mut out = vec![T::default(); interleaved.len()];
-    plane_blocks(&mut out, l).into_par_iter().enumerate().for_each(|(b, mut planes)| {
+    plane_pieces(&mut out, l, TRANSPOSE_BLOCK).into_par_iter().enumerate().for_each(|(b, mut planes)| {
         let first = b * TRANSPOSE_BLOCK;
         for (c, piece) in planes.iter_mut().enumerate() {
             for (k, v) in piece.iter_mut().enumerate() {
@@ -205,14 +205,14 @@ pub fn interleaved_to_planar<T: Copy + Default + Send + Sync>(interleaved: &[T],
     out
 }
 
-/// Every plane of planar values (L × n) split into the same pixel blocks: block b's pieces of all planes, so that
-/// each thread can take one block of every plane.
-fn plane_blocks<T>(values: &mut [T], classes: usize) -> Vec<Vec<&mut [T]>> {
+/// Every plane of planar values (L × n) split into the same blocks of `pixels` (the last may be shorter): block b's
+/// pieces of all planes, so that each thread can take one block of every plane.
+pub fn plane_pieces<T>(values: &mut [T], classes: usize, pixels: usize) -> Vec<Vec<&mut [T]>> {
     let n = values.len() / classes.max(1);
-    let mut blocks: Vec<Vec<&mut [T]>> =
-        (0..n.div_ceil(TRANSPOSE_BLOCK)).map(|_| Vec::with_capacity(classes)).collect();
+    let pixels = pixels.max(1);
+    let mut blocks: Vec<Vec<&mut [T]>> = (0..n.div_ceil(pixels)).map(|_| Vec::with_capacity(classes)).collect();
     for plane in values.chunks_mut(n.max(1)) {
-        for (b, piece) in plane.chunks_mut(TRANSPOSE_BLOCK).enumerate() {
+        for (b, piece) in plane.chunks_mut(pixels).enumerate() {
             blocks[b].push(piece);
         }
     }
@@ -226,7 +226,9 @@ pub fn softmax_planar(values: &mut [f32], classes: usize) {
     if classes == 0 {
         return;
     }
-    plane_blocks(values, classes).into_par_iter().for_each(|mut planes| simd::softmax_planes(&mut planes));
+    plane_pieces(values, classes, TRANSPOSE_BLOCK)
+        .into_par_iter()
+        .for_each(|mut planes| simd::softmax_planes(&mut planes));
 }
 
 /// Softmax over the classes of `planes` (one equally long slice per class, pixel k at index k of each), in place

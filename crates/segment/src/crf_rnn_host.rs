@@ -251,30 +251,26 @@ fn corrected_marginals<T: Real>(logits: &[T], pairwise: &[T], fine: Grid, coarse
     let band_rows = (BAND_PIXELS / fine.width).max(1);
     let band = band_rows * fine.width;
     let mut out = vec![T::ZERO; logits.len()];
-    let mut bands: Vec<Vec<&mut [T]>> = (0..n.div_ceil(band)).map(|_| Vec::new()).collect();
-    for plane in out.chunks_mut(n) {
-        for (b, piece) in plane.chunks_mut(band).enumerate() {
-            bands[b].push(piece);
-        }
-    }
-    bands.into_par_iter().enumerate().for_each(|(b, mut planes)| {
-        let mut top = vec![T::ZERO; coarse.width];
-        for (c, piece) in planes.iter_mut().enumerate() {
-            let (plane, energies) = (&logits[c * n..(c + 1) * n], &pairwise[c * m..(c + 1) * m]);
-            for (row, y) in piece.chunks_exact_mut(fine.width).zip(b * band_rows..) {
-                let (r0, r1, ty) = taps(y, coarse.height);
-                let (above, below) = (&energies[r0 * coarse.width..], &energies[r1 * coarse.width..]);
-                // The row's vertical interpolation once per cell, then along the row.
-                for ((t, &a), &b) in top.iter_mut().zip(above).zip(below) {
-                    *t = a + ty * (b - a);
-                }
-                for ((r, &z), &(c0, c1, tx)) in row.iter_mut().zip(&plane[y * fine.width..]).zip(&columns) {
-                    *r = z - (top[c0] + tx * (top[c1] - top[c0]));
+    matfusion_crf::plane_pieces(&mut out, logits.len() / n, band).into_par_iter().enumerate().for_each(
+        |(b, mut planes)| {
+            let mut top = vec![T::ZERO; coarse.width];
+            for (c, piece) in planes.iter_mut().enumerate() {
+                let (plane, energies) = (&logits[c * n..(c + 1) * n], &pairwise[c * m..(c + 1) * m]);
+                for (row, y) in piece.chunks_exact_mut(fine.width).zip(b * band_rows..) {
+                    let (r0, r1, ty) = taps(y, coarse.height);
+                    let (above, below) = (&energies[r0 * coarse.width..], &energies[r1 * coarse.width..]);
+                    // The row's vertical interpolation once per cell, then along the row.
+                    for ((t, &a), &b) in top.iter_mut().zip(above).zip(below) {
+                        *t = a + ty * (b - a);
+                    }
+                    for ((r, &z), &(c0, c1, tx)) in row.iter_mut().zip(&plane[y * fine.width..]).zip(&columns) {
+                        *r = z - (top[c0] + tx * (top[c1] - top[c0]));
+                    }
                 }
             }
-        }
-        softmax_across(&mut planes);
-    });
+            softmax_across(&mut planes);
+        },
+    );
     out
 }
 

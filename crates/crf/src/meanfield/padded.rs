@@ -73,27 +73,19 @@ impl DenseCrf {
             }
         }
         let step = Step::<V>::new(self, q, workspaces, tail);
-        split_blocks(out, l, n).into_par_iter().enumerate().for_each(|(b, block)| step.block(b, n, unary, block));
+        split_blocks(out, l).into_par_iter().enumerate().for_each(|(b, block)| step.block(b, n, unary, block));
     }
 }
 
 /// The output divided into the blocks' disjoint parts.
-fn split_blocks(out: Marginals<'_>, l: usize, n: usize) -> Vec<BlockOut<'_>> {
+fn split_blocks(out: Marginals<'_>, l: usize) -> Vec<BlockOut<'_>> {
     match out {
         Marginals::Interleaved(rows) => rows.chunks_mut(l * BLOCK).map(BlockOut::Rows).collect(),
-        Marginals::Planar { q, labels } => {
-            let mut blocks: Vec<Vec<&mut [f32]>> = (0..n.div_ceil(BLOCK)).map(|_| Vec::with_capacity(l)).collect();
-            for plane in q.chunks_mut(n) {
-                for (b, piece) in plane.chunks_mut(BLOCK).enumerate() {
-                    blocks[b].push(piece);
-                }
-            }
-            blocks
-                .into_iter()
-                .zip(labels.chunks_mut(BLOCK))
-                .map(|(planes, labels)| BlockOut::Planes(planes, labels))
-                .collect()
-        }
+        Marginals::Planar { q, labels } => crate::plane_pieces(q, l, BLOCK)
+            .into_iter()
+            .zip(labels.chunks_mut(BLOCK))
+            .map(|(planes, labels)| BlockOut::Planes(planes, labels))
+            .collect(),
     }
 }
 
