@@ -4,9 +4,8 @@ use std::sync::{Arc, Mutex, MutexGuard};
 
 use serde::{Deserialize, Serialize};
 
-use crate::lattice::{Lattice, PaddedWorkspace, Scaling};
+use crate::lattice::{Lattice, PaddedWorkspace, Scaling, Slicer};
 use crate::real::Real;
-use crate::simd::Row;
 use crate::CrfError;
 
 /// How a kernel's filter output is normalised.
@@ -164,15 +163,9 @@ impl Kernel {
         self.lattice.splat_blur_padded::<V>(q, classes, tail, self.scaling(false).input, workspace);
     }
 
-    /// [`Kernel::message`] after [`Kernel::prepare_padded`] (`q_i`: pixel i's row of the same q, padding zero).
-    #[inline(always)]
-    pub(crate) fn message_padded<const V: usize>(
-        &self,
-        workspace: &PaddedWorkspace,
-        i: usize,
-        q_i: impl FnOnce() -> Row<V>,
-    ) -> Row<V> {
-        self.lattice.slice_padded::<V>(workspace, i, q_i, &self.scaling(false))
+    /// The messages after [`Kernel::prepare_padded`], times `weight`.
+    pub(crate) fn slicer<'a, const V: usize>(&'a self, workspace: &'a PaddedWorkspace, weight: f32) -> Slicer<'a, V> {
+        Slicer::new(&self.lattice, workspace, self.scaling(false), weight)
     }
 
     /// The per-pixel factors of the normalisation around the raw filter (`transpose`: for `K̃ᵀ`).

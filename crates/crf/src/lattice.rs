@@ -17,6 +17,7 @@ use crate::CrfError;
 
 mod padded;
 pub use padded::PaddedWorkspace;
+pub(crate) use padded::Slicer;
 
 /// Largest feature dimension supported (lattice keys pack 16 coordinates).
 pub const MAX_DIM: usize = 16;

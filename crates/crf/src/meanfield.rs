@@ -297,6 +297,14 @@ impl DenseCrf {
     /// The marginals after `iterations` steps, keeping only two buffers (inference without a backward pass).
     pub fn marginals<T: Real>(&self, unary: &[T], iterations: usize) -> Result<Vec<T>, CrfError> {
         self.check_unary(unary)?;
+        if self.classes <= 32 {
+            let mut q = vec![T::ZERO; unary.len()];
+            if let (Some(u), Some(out)) = (T::as_f32(unary), T::as_f32_mut(&mut q)) {
+                let blocked = padded::blocked_energies(u, self.classes, false);
+                self.padded_inference(Energies::Blocked(&blocked), iterations, Marginals::Interleaved(out));
+                return Ok(q);
+            }
+        }
         let mut q = initial_marginals(unary, self.classes);
         let mut next = vec![T::ZERO; unary.len()];
         let mut state = IterationState::new(self.terms.len());
@@ -308,8 +316,9 @@ impl DenseCrf {
     }
 
     /// Mean-field inference from planar f32 energies (L × n, the layout of [`crate::infer`]): the marginals after
-    /// `iterations` steps, planar, and each pixel's most probable label. Up to 32 classes the steps read the planar
-    /// energies and the last one writes planar marginals and labels directly (no interleaved copies).
+    /// `iterations` steps, planar, and each pixel's most probable label. Up to 32 classes the steps read the
+    /// energies reordered once into blocks of eight pixels, and the last one writes planar marginals and labels
+    /// directly.
     pub fn infer_planar(&self, unary: &[f32], iterations: usize) -> Result<(Vec<f32>, Vec<i32>), CrfError> {
         self.check_unary(unary)?;
         let l = self.classes;
@@ -319,23 +328,38 @@ impl DenseCrf {
             let labels = q.par_chunks(l).map(simd::argmax).collect();
             return Ok((crate::interleaved_to_planar(&q, l), labels));
         }
-        let mut padded = Vec::new();
         let (mut q_planar, mut labels) = (vec![0f32; unary.len()], vec![0i32; n]);
-        let mut step =
-            |q: Option<&[f32]>, out: Marginals<'_>| self.padded_step(Energies::Planar(unary), q, out, &mut padded);
+        let last = Marginals::Planar { q: &mut q_planar, labels: &mut labels };
         if iterations == 0 {
-            step(None, Marginals::Planar { q: &mut q_planar, labels: &mut labels });
-            return Ok((q_planar, labels));
+            self.padded_inference(Energies::Planar(unary), 0, last);
+        } else {
+            let blocked = padded::blocked_energies(unary, l, true);
+            self.padded_inference(Energies::Blocked(&blocked), iterations, last);
         }
-        let mut q = vec![0f32; unary.len()];
+        Ok((q_planar, labels))
+    }
+
+    /// The f32 steps for at most 32 classes: `Q⁰ = softmax(−U)`, then `iterations` steps, the last one (or `Q⁰`)
+    /// into `last`; the others interleaved.
+    fn padded_inference(&self, unary: Energies<'_>, iterations: usize, last: Marginals<'_>) {
+        let len = match &last {
+            Marginals::Interleaved(rows) => rows.len(),
+            Marginals::Planar { q, .. } => q.len(),
+        };
+        let mut padded = Vec::new();
+        let mut step = |q: Option<&[f32]>, out: Marginals<'_>| self.padded_step(unary, q, out, &mut padded);
+        if iterations == 0 {
+            step(None, last);
+            return;
+        }
+        let mut q = vec![0f32; len];
         step(None, Marginals::Interleaved(&mut q));
-        let mut next = vec![0f32; if iterations > 1 { unary.len() } else { 0 }];
+        let mut next = vec![0f32; if iterations > 1 { len } else { 0 }];
         for _ in 1..iterations {
             step(Some(&q), Marginals::Interleaved(&mut next));
             std::mem::swap(&mut q, &mut next);
         }
-        step(Some(&q), Marginals::Planar { q: &mut q_planar, labels: &mut labels });
-        Ok((q_planar, labels))
+        step(Some(&q), last);
     }
 
     /// [`DenseCrf::step_padded`] with the vector count for the classes; false (nothing done) above 32 classes.

@@ -8,7 +8,11 @@ fn noise(seed: u64, n: usize) -> Vec<f64> {
 
 /// A 64 × 48 image, left half red-ish and right half blue-ish with a bump, and its true labels.
 fn two_regions() -> (Vec<u8>, Vec<usize>, usize, usize) {
-    let (w, h) = (64, 48);
+    two_regions_of(64, 48)
+}
+
+/// [`two_regions`] at any size.
+fn two_regions_of(w: usize, h: usize) -> (Vec<u8>, Vec<usize>, usize, usize) {
     let r = noise(5, w * h * 3);
     let mut rgb = Vec::new();
     let mut truth = Vec::new();
@@ -189,11 +193,24 @@ fn explicit_step(crf: &DenseCrf, unary: &[f64]) -> Vec<f64> {
 /// compatibility (seeded by `seed`), else Potts with scalar weights 3 and 10.
 fn crf_with_matrices(config: &DenseCrfConfig, l: usize, learned: bool, seed: u64) -> DenseCrf {
     let (rgb, _, w, h) = two_regions();
+    crf_with_matrices_on(&rgb, w, h, config, l, learned, seed)
+}
+
+/// [`crf_with_matrices`] on any image.
+fn crf_with_matrices_on(
+    rgb: &[u8],
+    w: usize,
+    h: usize,
+    config: &DenseCrfConfig,
+    l: usize,
+    learned: bool,
+    seed: u64,
+) -> DenseCrf {
     let r = noise(seed, 3 * l * l);
     let full = |k: usize, scale: f64| {
         ClassMatrix::new(l, (0..l * l).map(|i| scale * (r[k * l * l + i] - 0.3)).collect()).unwrap()
     };
-    let [smooth, appearance] = config.kernels(&rgb, w, h, None).unwrap();
+    let [smooth, appearance] = config.kernels(rgb, w, h, None).unwrap();
     let (w1, w2, mu) = if learned {
         (full(0, 2.0), full(1, 3.0), full(2, 1.5))
     } else {
@@ -225,9 +242,12 @@ fn a_step_with_learned_matrices_equals_its_definition() {
 fn f32_inference_equals_the_f64_reference_for_any_class_count() {
     // f32 runs the vectorised step (classes padded to whole eight-lane vectors, up to 32 classes), f64 the generic
     // one: the same marginals to f32 precision, for class counts around the vector boundaries, Potts and learned
-    // matrices, with and without self messages. 64 × 48 pixels: several pixel blocks, and a tail of the last one.
-    let (_, _, w, h) = two_regions();
-    for l in [1usize, 2, 4, 7, 8, 9, 23, 32, 33] {
+    // matrices, with and without self messages. 64 × 48 pixels: several whole pixel blocks; 37 × 23: a short last
+    // block, which ends in a group of fewer than eight pixels (the steps take eight at a time).
+    for (w, h, l) in
+        [1usize, 2, 4, 7, 8, 9, 23, 32, 33].map(|l| (64, 48, l)).into_iter().chain([(37, 23, 23), (37, 23, 9)])
+    {
+        let (rgb, _, _, _) = two_regions_of(w, h);
         let unary: Vec<f64> = noise(32, w * h * l).iter().map(|v| 3.0 * v).collect();
         let unary32: Vec<f32> = unary.iter().map(|&v| v as f32).collect();
         let (symmetric, by_ones) = (Normalization::Symmetric, Normalization::DivideByOnes);
@@ -235,7 +255,7 @@ fn f32_inference_equals_the_f64_reference_for_any_class_count() {
             [(false, false, symmetric), (true, true, symmetric), (false, true, symmetric), (false, true, by_ones)]
         {
             let config = DenseCrfConfig { exclude_self, normalization, ..Default::default() };
-            let crf = crf_with_matrices(&config, l, learned, 31);
+            let crf = crf_with_matrices_on(&rgb, w, h, &config, l, learned, 31);
             let reference = crf.marginals(&unary, 5).unwrap();
             let ours = crf.marginals(&unary32, 5).unwrap();
             let worst = ours.iter().zip(&reference).map(|(&a, &b)| (a as f64 - b).abs()).fold(0.0, f64::max);

@@ -53,7 +53,11 @@ impl Lattice {
         workspace.values.resize(m * V, f32x8::ZERO);
         workspace.next.resize(m * V, f32x8::ZERO);
         let (mut values, mut next) = (std::mem::take(&mut workspace.values), std::mem::take(&mut workspace.next));
-        sum_partials(&mut values, &workspace.partial);
+        match workspace.partial.as_mut_slice() {
+            // One thread's buffer is the sum: swapped in, not copied (it is zeroed again before its next splat).
+            [only] => std::mem::swap(&mut values, only),
+            partial => sum_partials(&mut values, partial),
+        }
         let half = f32x8::splat(0.5);
         for j in 0..=d {
             let neighbours = &self.neighbours[j * m..(j + 1) * m];
@@ -107,42 +111,81 @@ impl Lattice {
         }
     }
 
-    /// Point i's filtered values `s_out_i (α Σ_r b_r V(v_r) − w_self_i s_in_i q_i)` after
-    /// [`Lattice::splat_blur_padded`] of the same `q` (`q_i`: point i's row, padding zero).
+    /// `acc += scale Σ_r b_r V(v_r)` over point i's `R` simplex vertices (0: d + 1 found at run time).
     #[inline(always)]
-    pub(crate) fn slice_padded<const V: usize>(
+    fn interpolate_into<const V: usize, const R: usize>(
         &self,
-        workspace: &PaddedWorkspace,
+        values: &[Row<V>],
         i: usize,
-        q_i: impl FnOnce() -> Row<V>,
-        scaling: &Scaling,
-    ) -> Row<V> {
-        let s_out = scaling.output.map_or(1.0, |f| f[i]);
-        let scale = workspace.alpha * s_out;
-        let values = workspace.values.as_chunks::<V>().0;
-        // The same branch for every point of a lattice: predicted, and it lets the vertex loop unroll.
-        let mut acc = match self.d {
-            2 => self.interpolate::<V, 3>(values, i, scale),
-            3 => self.interpolate::<V, 4>(values, i, scale),
-            5 => self.interpolate::<V, 6>(values, i, scale),
-            6 => self.interpolate::<V, 7>(values, i, scale),
-            _ => self.interpolate::<V, 0>(values, i, scale),
-        };
-        if let Some(w) = scaling.subtract_self {
-            let s_in = scaling.input.map_or(1.0, |f| f[i]);
-            axpy_row(&mut acc, -(w[i] * s_in * s_out), &q_i());
+        scale: f32,
+        acc: &mut Row<V>,
+    ) {
+        let r = if R == 0 { self.d + 1 } else { R };
+        for (&p, &b) in self.vertex[i * r..i * r + r].iter().zip(&self.weight[i * r..i * r + r]) {
+            axpy_row(acc, b * scale, &values[p as usize]);
         }
-        acc
+    }
+}
+
+/// A kernel's messages in one mean-field step, after [`Lattice::splat_blur_padded`]: point i's message is
+/// `w s_out_i (α Σ_r b_r V(v_r) − w_self_i s_in_i q_i)` (`w`: a scalar weight of the kernel, 1 for none). What is the
+/// same for every point (the workspace's rows, the scalings, α and w) is resolved once, and the dispatch on the
+/// dimension once per eight points: per point and kernel, these had cost more instructions than the
+/// interpolation's multiply-adds (510 per pixel for the two kernels at 640×480, cachegrind).
+pub(crate) struct Slicer<'a, const V: usize> {
+    lattice: &'a Lattice,
+    values: &'a [Row<V>],
+    alpha: f32,
+    weight: f32,
+    scaling: Scaling<'a>,
+}
+
+impl<'a, const V: usize> Slicer<'a, V> {
+    pub(crate) fn new(lattice: &'a Lattice, workspace: &'a PaddedWorkspace, scaling: Scaling<'a>, weight: f32) -> Self {
+        let values = workspace.values.as_chunks::<V>().0;
+        Slicer { lattice, values, alpha: workspace.alpha, weight, scaling }
     }
 
-    /// `scale Σ_r b_r V(v_r)` over point i's `R` simplex vertices (0: d + 1 found at run time).
+    /// Adds the messages of points i0..i0 + 8 to `acc` (`q`: a point's row, padding zero; called only where self
+    /// messages are subtracted).
     #[inline(always)]
-    fn interpolate<const V: usize, const R: usize>(&self, values: &[Row<V>], i: usize, scale: f32) -> Row<V> {
-        let r = if R == 0 { self.d + 1 } else { R };
-        let mut acc = [f32x8::ZERO; V];
-        for (&p, &b) in self.vertex[i * r..i * r + r].iter().zip(&self.weight[i * r..i * r + r]) {
-            axpy_row(&mut acc, b * scale, &values[p as usize]);
+    pub(crate) fn add_messages8(&self, i0: usize, acc: &mut [Row<V>; 8], q: impl Fn(usize) -> Row<V>) {
+        // The same branch for every point of a lattice: predicted, and it lets the vertex loop unroll.
+        match self.lattice.d {
+            2 => self.add_messages8_of::<3>(i0, acc, &q),
+            3 => self.add_messages8_of::<4>(i0, acc, &q),
+            5 => self.add_messages8_of::<6>(i0, acc, &q),
+            6 => self.add_messages8_of::<7>(i0, acc, &q),
+            _ => self.add_messages8_of::<0>(i0, acc, &q),
         }
-        acc
+    }
+
+    /// Adds point i's message to `acc`.
+    #[inline(always)]
+    pub(crate) fn add_message(&self, i: usize, acc: &mut Row<V>, q: impl Fn(usize) -> Row<V>) {
+        match self.lattice.d {
+            2 => self.add_message_of::<3>(i, acc, &q),
+            3 => self.add_message_of::<4>(i, acc, &q),
+            5 => self.add_message_of::<6>(i, acc, &q),
+            6 => self.add_message_of::<7>(i, acc, &q),
+            _ => self.add_message_of::<0>(i, acc, &q),
+        }
+    }
+
+    #[inline(always)]
+    fn add_messages8_of<const R: usize>(&self, i0: usize, acc: &mut [Row<V>; 8], q: &impl Fn(usize) -> Row<V>) {
+        for (r, a) in acc.iter_mut().enumerate() {
+            self.add_message_of::<R>(i0 + r, a, q);
+        }
+    }
+
+    #[inline(always)]
+    fn add_message_of<const R: usize>(&self, i: usize, acc: &mut Row<V>, q: &impl Fn(usize) -> Row<V>) {
+        let scale = self.weight * self.scaling.output.map_or(1.0, |f| f[i]);
+        self.lattice.interpolate_into::<V, R>(self.values, i, self.alpha * scale, acc);
+        if let Some(w) = self.scaling.subtract_self {
+            let s_in = self.scaling.input.map_or(1.0, |f| f[i]);
+            axpy_row(acc, -(w[i] * s_in * scale), &q(i));
+        }
     }
 }

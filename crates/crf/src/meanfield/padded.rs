@@ -8,7 +8,7 @@ use rayon::prelude::*;
 use wide::f32x8;
 
 use super::{column_major, DenseCrf, Structure};
-use crate::lattice::PaddedWorkspace;
+use crate::lattice::{PaddedWorkspace, Slicer};
 use crate::simd::{self, Columns, Row};
 
 /// The unary energies −log p of a step.
@@ -18,6 +18,42 @@ pub(super) enum Energies<'a> {
     Interleaved(&'a [f32]),
     /// L × n, class-major.
     Planar(&'a [f32]),
+    /// Eight pixels' energies per class vector, `[group][class][lane]` for pixel 8 group + lane (the last group's
+    /// missing pixels zero): the layout of the eight-pixel update's columns, read as one sequential stream with
+    /// no transposes. [`blocked_energies`] makes it once per inference. (Planar energies are 23 streams a plane
+    /// apart, eight values from each per eight pixels: their loads took half of the update's own time at 640×480.)
+    Blocked(&'a [f32]),
+}
+
+/// Pixels' energies (planar `[class][pixel]` or interleaved `[pixel][class]`, `classes` per pixel) in the layout of
+/// [`Energies::Blocked`].
+pub(super) fn blocked_energies(unary: &[f32], classes: usize, planar: bool) -> Vec<f32> {
+    let n = unary.len() / classes;
+    let group_len = classes * 8;
+    let mut blocked = vec![0f32; n.div_ceil(8) * group_len];
+    // Tasks of 64 groups (512 pixels).
+    blocked.par_chunks_mut(64 * group_len).enumerate().for_each(|(t, groups)| {
+        let first = t * 64 * 8;
+        for (g, group) in groups.chunks_exact_mut(group_len).enumerate() {
+            let p0 = first + 8 * g;
+            let lanes = 8.min(n - p0);
+            for (c, lane_values) in group.chunks_exact_mut(8).enumerate() {
+                if planar {
+                    let plane = &unary[c * n + p0..c * n + p0 + lanes];
+                    // A whole group as one fixed-size copy (a run-time length would be a memcpy call).
+                    match (lane_values.first_chunk_mut::<8>(), plane.first_chunk::<8>()) {
+                        (Some(to), Some(from)) => *to = *from,
+                        _ => lane_values[..lanes].copy_from_slice(plane),
+                    }
+                } else {
+                    for (lane, v) in lane_values[..lanes].iter_mut().enumerate() {
+                        *v = unary[(p0 + lane) * classes + c];
+                    }
+                }
+            }
+        }
+    });
+    blocked
 }
 
 /// Where a step writes its marginals.
@@ -42,8 +78,9 @@ struct Step<'a, const V: usize> {
     crf: &'a DenseCrf,
     /// The previous marginals (none for Q⁰ = softmax(−U)).
     q: Option<&'a [f32]>,
-    workspaces: &'a [PaddedWorkspace],
-    scalar_weights: Option<Vec<f32>>,
+    /// Each kernel's messages, times its scalar weight for the Potts model with scalar weights.
+    slicers: Vec<Slicer<'a, V>>,
+    /// That model's Potts penalty.
     potts: Option<f32>,
     /// Otherwise the products μ W_k, each column as a padded row (for pixels one at a time) ...
     combined: Vec<Vec<Row<V>>>,
@@ -62,8 +99,9 @@ impl DenseCrf {
         workspaces: &mut Vec<PaddedWorkspace>,
     ) {
         let l = self.classes;
-        let n = match unary {
-            Energies::Interleaved(u) | Energies::Planar(u) => u.len() / l,
+        let n = match &out {
+            Marginals::Interleaved(rows) => rows.len() / l,
+            Marginals::Planar { labels, .. } => labels.len(),
         };
         let tail = simd::tail_mask::<V>(l);
         workspaces.resize_with(self.terms.len(), PaddedWorkspace::default);
@@ -106,10 +144,20 @@ impl<'a, const V: usize> Step<'a, V> {
             Structure::Potts(a) => Some(a as f32),
             _ => None,
         };
-        let products: Vec<Vec<f64>> = match (&scalar_weights, potts) {
-            (Some(_), Some(_)) => Vec::new(),
-            _ => crf.terms.iter().map(|t| crf.compatibility.times(&t.weight)).collect(),
+        let (products, potts, weights): (Vec<Vec<f64>>, _, _) = match (scalar_weights, potts) {
+            (Some(weights), Some(a)) => (Vec::new(), Some(a), weights),
+            _ => {
+                let products = crf.terms.iter().map(|t| crf.compatibility.times(&t.weight)).collect();
+                (products, None, vec![1.0; crf.terms.len()])
+            }
         };
+        let slicers = crf
+            .terms
+            .iter()
+            .zip(workspaces)
+            .zip(weights)
+            .map(|((term, workspace), w)| term.kernel.slicer::<V>(workspace, w))
+            .collect();
         let combined = products
             .iter()
             .map(|product| {
@@ -118,7 +166,13 @@ impl<'a, const V: usize> Step<'a, V> {
             })
             .collect();
         let combined_blocks = products.iter().map(|product| row_blocks::<V>(product, l)).collect();
-        Step { crf, q, workspaces, scalar_weights, potts, combined, combined_blocks, tail }
+        Step { crf, q, slicers, potts, combined, combined_blocks, tail }
+    }
+
+    /// Pixel i's row of the previous marginals (padding zero), for the self messages.
+    #[inline(always)]
+    fn q_row(&self, q: &[f32], i: usize) -> Row<V> {
+        simd::load_row_masked::<V>(q, i * self.crf.classes, self.tail)
     }
 
     /// The pairwise part of pixel i's update, `Z_i + U_i`: `−μ Σ_k W_k M_k` (Potts: `a (P_i − Σ_j P_ij)`).
@@ -126,33 +180,41 @@ impl<'a, const V: usize> Step<'a, V> {
     fn pairwise(&self, i: usize) -> Row<V> {
         let mut z = [f32x8::ZERO; V];
         let Some(q) = self.q else { return z };
-        let l = self.crf.classes;
-        let q_i = || simd::load_row_masked::<V>(q, i * l, self.tail);
-        let terms = self.crf.terms.iter().zip(self.workspaces);
-        match (&self.scalar_weights, self.potts) {
-            (Some(w), Some(a)) => {
+        let q_row = |i| self.q_row(q, i);
+        match self.potts {
+            Some(a) => {
                 let mut p = [f32x8::ZERO; V];
-                for ((term, workspace), &w_k) in terms.zip(w) {
-                    simd::axpy_row(&mut p, w_k, &term.kernel.message_padded::<V>(workspace, i, q_i));
+                for slicer in &self.slicers {
+                    slicer.add_message(i, &mut p, q_row);
                 }
-                let (sum, a) = (f32x8::splat(simd::row_sum(&p)), f32x8::splat(a));
-                for (zv, &pv) in z.iter_mut().zip(&p) {
-                    *zv = (pv - sum) * a;
-                }
+                potts_energies(&p, a)
             }
-            _ => {
-                for ((term, workspace), columns) in terms.zip(&self.combined) {
-                    let message = flatten(&term.kernel.message_padded::<V>(workspace, i, q_i));
-                    for (column, &mj) in columns.iter().zip(&message) {
+            None => {
+                for (slicer, columns) in self.slicers.iter().zip(&self.combined) {
+                    let mut message = [f32x8::ZERO; V];
+                    slicer.add_message(i, &mut message, q_row);
+                    for (column, &mj) in columns.iter().zip(&flatten(&message)) {
                         let mj = f32x8::splat(mj);
                         for (zv, &c) in z.iter_mut().zip(column) {
                             *zv = mj.mul_neg_add(c, *zv);
                         }
                     }
                 }
+                z
             }
         }
-        z
+    }
+
+    /// [`Step::pairwise`] of pixels i0..i0 + 8 for the Potts model with scalar weights.
+    #[inline(always)]
+    fn pairwise_potts8(&self, i0: usize, a: f32) -> [Row<V>; 8] {
+        let mut p = [[f32x8::ZERO; V]; 8];
+        if let Some(q) = self.q {
+            for slicer in &self.slicers {
+                slicer.add_messages8(i0, &mut p, |i| self.q_row(q, i));
+            }
+        }
+        p.map(|p| potts_energies(&p, a))
     }
 
     /// [`Step::pairwise`] of pixels i0..i0 + 8 for full matrices, transposed (one pixel per lane). Class c's
@@ -165,12 +227,9 @@ impl<'a, const V: usize> Step<'a, V> {
         let mut z: Columns<V> = [[f32x8::ZERO; 8]; V];
         let Some(q) = self.q else { return z };
         let l = self.crf.classes;
-        let terms = self.crf.terms.iter().zip(self.workspaces).zip(&self.combined_blocks);
-        for ((term, workspace), product) in terms {
-            let messages: [Row<V>; 8] = std::array::from_fn(|r| {
-                let i = i0 + r;
-                term.kernel.message_padded::<V>(workspace, i, || simd::load_row_masked::<V>(q, i * l, self.tail))
-            });
+        for (slicer, product) in self.slicers.iter().zip(&self.combined_blocks) {
+            let mut messages = [[f32x8::ZERO; V]; 8];
+            slicer.add_messages8(i0, &mut messages, |i| self.q_row(q, i));
             let messages = simd::transpose_rows(&messages);
             let messages = &messages.as_flattened()[..l];
             for (block, (z_block, rows)) in z.iter_mut().zip(product.chunks_exact(8 * l)).enumerate() {
@@ -197,8 +256,8 @@ impl<'a, const V: usize> Step<'a, V> {
         let mut k = 0;
         while k + 8 <= count {
             let i0 = first + k;
-            let mut columns = if self.combined_blocks.is_empty() {
-                let mut rows: [Row<V>; 8] = std::array::from_fn(|r| self.pairwise(i0 + r));
+            let mut columns = if let Some(a) = self.potts {
+                let mut rows = self.pairwise_potts8(i0, a);
                 if let Energies::Interleaved(u) = unary {
                     for (r, row) in rows.iter_mut().enumerate() {
                         for (z, &uv) in row.iter_mut().zip(&simd::load_row::<V>(u, (i0 + r) * l)) {
@@ -219,10 +278,19 @@ impl<'a, const V: usize> Step<'a, V> {
                 }
                 columns
             };
-            if let Energies::Planar(u) = unary {
-                for (c, z) in columns.as_flattened_mut()[..l].iter_mut().enumerate() {
-                    *z -= simd::load_row::<1>(u, c * n + i0)[0];
+            match unary {
+                Energies::Planar(u) => {
+                    for (c, z) in columns.as_flattened_mut()[..l].iter_mut().enumerate() {
+                        *z -= simd::load_row::<1>(u, c * n + i0)[0];
+                    }
                 }
+                Energies::Blocked(u) => {
+                    let group = &u[i0 * l..(i0 + 8) * l];
+                    for (z, &uv) in columns.as_flattened_mut()[..l].iter_mut().zip(group.as_chunks::<8>().0) {
+                        *z -= f32x8::new(uv);
+                    }
+                }
+                Energies::Interleaved(_) => {}
             }
             simd::softmax_columns(&mut columns, l);
             match &mut out {
@@ -254,6 +322,14 @@ impl<'a, const V: usize> Step<'a, V> {
                     }
                     simd::load_row::<V>(&values, 0)
                 }
+                Energies::Blocked(u) => {
+                    let group = &u[(i / 8) * 8 * l..];
+                    let mut values = [0f32; 32];
+                    for (c, v) in values.iter_mut().enumerate().take(l) {
+                        *v = group[c * 8 + i % 8];
+                    }
+                    simd::load_row::<V>(&values, 0)
+                }
             };
             for (zv, &uv) in z.iter_mut().zip(&u_i) {
                 *zv -= uv;
@@ -271,6 +347,13 @@ impl<'a, const V: usize> Step<'a, V> {
             }
         }
     }
+}
+
+/// `a (P − Σ_j P_j)`: the Potts compatibility applied to weighted messages `p` (padding lanes zero).
+#[inline(always)]
+fn potts_energies<const V: usize>(p: &Row<V>, a: f32) -> Row<V> {
+    let (sum, a) = (f32x8::splat(simd::row_sum(p)), f32x8::splat(a));
+    p.map(|pv| (pv - sum) * a)
 }
 
 /// An L×L matrix (row-major f64) as f32 in blocks of eight rows, each block column by column: `[block][j][r]`
