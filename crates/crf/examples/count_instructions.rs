@@ -14,6 +14,7 @@
 //! - `crf-rnn N`: N iterations of the CRF-RNN layer's inference at 320×240 (learned matrices, no self messages,
 //!   divide-by-ones, pixel-major energies).
 //! - `appearance N`: N builds of the CRF-RNN appearance kernel at 320×240 (lattice, normaliser, self weights).
+//! - `potts-setup N`: N builds of pydensecrf's model at 640×480 (both kernels, the smoothness kernel not reused).
 
 use std::error::Error;
 use std::path::PathBuf;
@@ -27,7 +28,7 @@ fn main() -> Result<(), Box<dyn Error>> {
     let args: Vec<String> = std::env::args().skip(1).collect();
     let (mode, count) = match args.as_slice() {
         [mode, count] => (mode.as_str(), count.parse::<usize>()?),
-        _ => return Err("usage: count_instructions potts|crf-rnn|appearance N".into()),
+        _ => return Err("usage: count_instructions potts|crf-rnn|appearance|potts-setup N".into()),
     };
     let path = PathBuf::from(env!("CARGO_MANIFEST_DIR"))
         .join("../../../shared/data/tum_fr1_rpy_head/rgb/1305031237.493702.png");
@@ -72,7 +73,13 @@ fn main() -> Result<(), Box<dyn Error>> {
                 drop(Kernel::new(&features, 5, Normalization::DivideByOnes, true)?);
             }
         }
-        other => return Err(format!("unknown mode {other}: potts, crf-rnn or appearance").into()),
+        "potts-setup" => {
+            for _ in 0..count {
+                Kernel::clear_position_cache();
+                drop(DenseCrfConfig::default().build(&rgb, w, h, CLASSES, None)?);
+            }
+        }
+        other => return Err(format!("unknown mode {other}: potts, crf-rnn, appearance or potts-setup").into()),
     }
     Ok(())
 }

@@ -139,32 +139,31 @@ impl DenseCrfConfig {
         }
         self.validate()?;
         let (norm, exclude) = (self.normalization, self.exclude_self);
-        match depth {
-            None => Ok([
-                Kernel::positions(width, height, self.sxy_gauss, norm, exclude)?,
-                Kernel::new(
-                    &kernel::bilateral_features(rgb, width, height, self.sxy_bilateral, self.srgb),
-                    5,
-                    norm,
-                    exclude,
-                )?,
-            ]),
+        // The two kernels are built side by side: each build has sequential phases (numbering the lattice points,
+        // inverting the neighbour table) in which the other's parallel work fills the idle threads.
+        let (smooth, appearance) = match depth {
+            None => rayon::join(
+                || Kernel::positions(width, height, self.sxy_gauss, norm, exclude),
+                || {
+                    let features = kernel::bilateral_features(rgb, width, height, self.sxy_bilateral, self.srgb);
+                    Kernel::new(&features, 5, norm, exclude)
+                },
+            ),
             Some(d) => {
                 if d.depth_m.len() != n {
                     return Err(CrfError::Invalid(format!("depth has {} pixels, image {n}", d.depth_m.len())));
                 }
                 let points = kernel::camera_points(&d.depth_m, width, height, d.fx, d.fy, d.cx, d.cy);
-                Ok([
-                    Kernel::new(&kernel::point_features(&points, self.xyz_gauss), 3, norm, exclude)?,
-                    Kernel::new(
-                        &kernel::depth_bilateral_features(rgb, &points, self.xyz_bilateral, self.srgb),
-                        6,
-                        norm,
-                        exclude,
-                    )?,
-                ])
+                rayon::join(
+                    || Kernel::new(&kernel::point_features(&points, self.xyz_gauss), 3, norm, exclude),
+                    || {
+                        let features = kernel::depth_bilateral_features(rgb, &points, self.xyz_bilateral, self.srgb);
+                        Kernel::new(&features, 6, norm, exclude)
+                    },
+                )
             }
-        }
+        };
+        Ok([smooth?, appearance?])
     }
 }
 
