@@ -300,8 +300,9 @@ impl DenseCrf {
         if self.classes <= 32 {
             let mut q = vec![T::ZERO; unary.len()];
             if let (Some(u), Some(out)) = (T::as_f32(unary), T::as_f32_mut(&mut q)) {
-                let blocked = padded::blocked_energies(u, self.classes, false);
-                self.padded_inference(Energies::Blocked(&blocked), iterations, Marginals::Interleaved(out));
+                // Interleaved energies are read as they are: eight pixels' rows are one contiguous stream already
+                // (their transposes in each step cost less than a reorder's scattered stores).
+                self.padded_inference(Energies::Interleaved(u), iterations, Marginals::Interleaved(out));
                 return Ok(q);
             }
         }
@@ -333,7 +334,7 @@ impl DenseCrf {
         if iterations == 0 {
             self.padded_inference(Energies::Planar(unary), 0, last);
         } else {
-            let blocked = padded::blocked_energies(unary, l, true);
+            let blocked = padded::blocked_energies(unary, l);
             self.padded_inference(Energies::Blocked(&blocked), iterations, last);
         }
         Ok((q_planar, labels))

@@ -25,9 +25,8 @@ pub(super) enum Energies<'a> {
     Blocked(&'a [f32]),
 }
 
-/// Pixels' energies (planar `[class][pixel]` or interleaved `[pixel][class]`, `classes` per pixel) in the layout of
-/// [`Energies::Blocked`].
-pub(super) fn blocked_energies(unary: &[f32], classes: usize, planar: bool) -> Vec<f32> {
+/// Planar energies (`[class][pixel]`, `classes` per pixel) in the layout of [`Energies::Blocked`].
+pub(super) fn blocked_energies(unary: &[f32], classes: usize) -> Vec<f32> {
     let n = unary.len() / classes;
     let group_len = classes * 8;
     let mut blocked = vec![0f32; n.div_ceil(8) * group_len];
@@ -38,17 +37,11 @@ pub(super) fn blocked_energies(unary: &[f32], classes: usize, planar: bool) -> V
             let p0 = first + 8 * g;
             let lanes = 8.min(n - p0);
             for (c, lane_values) in group.chunks_exact_mut(8).enumerate() {
-                if planar {
-                    let plane = &unary[c * n + p0..c * n + p0 + lanes];
-                    // A whole group as one fixed-size copy (a run-time length would be a memcpy call).
-                    match (lane_values.first_chunk_mut::<8>(), plane.first_chunk::<8>()) {
-                        (Some(to), Some(from)) => *to = *from,
-                        _ => lane_values[..lanes].copy_from_slice(plane),
-                    }
-                } else {
-                    for (lane, v) in lane_values[..lanes].iter_mut().enumerate() {
-                        *v = unary[(p0 + lane) * classes + c];
-                    }
+                let plane = &unary[c * n + p0..c * n + p0 + lanes];
+                // A whole group as one fixed-size copy (a run-time length would be a memcpy call).
+                match (lane_values.first_chunk_mut::<8>(), plane.first_chunk::<8>()) {
+                    (Some(to), Some(from)) => *to = *from,
+                    _ => lane_values[..lanes].copy_from_slice(plane),
                 }
             }
         }
