@@ -130,7 +130,7 @@ impl Lattice {
 /// A kernel's messages in one mean-field step, after [`Lattice::splat_blur_padded`]: point i's message is
 /// `w s_out_i (α Σ_r b_r V(v_r) − w_self_i s_in_i q_i)` (`w`: a scalar weight of the kernel, 1 for none). What is the
 /// same for every point (the workspace's rows, the scalings, α and w) is resolved once, and the dispatch on the
-/// dimension once per eight points: per point and kernel, these had cost more instructions than the
+/// dimension once per eight points (a call): per point and kernel, these had cost more instructions than the
 /// interpolation's multiply-adds (510 per pixel for the two kernels at 640×480, cachegrind).
 pub(crate) struct Slicer<'a, const V: usize> {
     lattice: &'a Lattice,
@@ -146,36 +146,24 @@ impl<'a, const V: usize> Slicer<'a, V> {
         Slicer { lattice, values, alpha: workspace.alpha, weight, scaling }
     }
 
-    /// Adds the messages of points i0..i0 + 8 to `acc` (`q`: a point's row, padding zero; called only where self
-    /// messages are subtracted).
+    /// Adds the messages of points first.. to `acc`, one row each (`q`: a point's row, padding zero; called only
+    /// where self messages are subtracted).
     #[inline(always)]
-    pub(crate) fn add_messages8(&self, i0: usize, acc: &mut [Row<V>; 8], q: impl Fn(usize) -> Row<V>) {
-        // The same branch for every point of a lattice: predicted, and it lets the vertex loop unroll.
+    pub(crate) fn add_messages(&self, first: usize, acc: &mut [Row<V>], q: impl Fn(usize) -> Row<V>) {
+        // The same branch for every call on a lattice: predicted, and it lets the vertex loop unroll.
         match self.lattice.d {
-            2 => self.add_messages8_of::<3>(i0, acc, &q),
-            3 => self.add_messages8_of::<4>(i0, acc, &q),
-            5 => self.add_messages8_of::<6>(i0, acc, &q),
-            6 => self.add_messages8_of::<7>(i0, acc, &q),
-            _ => self.add_messages8_of::<0>(i0, acc, &q),
-        }
-    }
-
-    /// Adds point i's message to `acc`.
-    #[inline(always)]
-    pub(crate) fn add_message(&self, i: usize, acc: &mut Row<V>, q: impl Fn(usize) -> Row<V>) {
-        match self.lattice.d {
-            2 => self.add_message_of::<3>(i, acc, &q),
-            3 => self.add_message_of::<4>(i, acc, &q),
-            5 => self.add_message_of::<6>(i, acc, &q),
-            6 => self.add_message_of::<7>(i, acc, &q),
-            _ => self.add_message_of::<0>(i, acc, &q),
+            2 => self.add_messages_of::<3>(first, acc, &q),
+            3 => self.add_messages_of::<4>(first, acc, &q),
+            5 => self.add_messages_of::<6>(first, acc, &q),
+            6 => self.add_messages_of::<7>(first, acc, &q),
+            _ => self.add_messages_of::<0>(first, acc, &q),
         }
     }
 
     #[inline(always)]
-    fn add_messages8_of<const R: usize>(&self, i0: usize, acc: &mut [Row<V>; 8], q: &impl Fn(usize) -> Row<V>) {
-        for (r, a) in acc.iter_mut().enumerate() {
-            self.add_message_of::<R>(i0 + r, a, q);
+    fn add_messages_of<const R: usize>(&self, first: usize, acc: &mut [Row<V>], q: &impl Fn(usize) -> Row<V>) {
+        for (k, a) in acc.iter_mut().enumerate() {
+            self.add_message_of::<R>(first + k, a, q);
         }
     }
 

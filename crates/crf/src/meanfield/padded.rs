@@ -178,14 +178,14 @@ impl<'a, const V: usize> Step<'a, V> {
             Some(a) => {
                 let mut p = [f32x8::ZERO; V];
                 for slicer in &self.slicers {
-                    slicer.add_message(i, &mut p, q_row);
+                    slicer.add_messages(i, std::slice::from_mut(&mut p), q_row);
                 }
                 potts_energies(&p, a)
             }
             None => {
                 for (slicer, columns) in self.slicers.iter().zip(&self.combined) {
                     let mut message = [f32x8::ZERO; V];
-                    slicer.add_message(i, &mut message, q_row);
+                    slicer.add_messages(i, std::slice::from_mut(&mut message), q_row);
                     for (column, &mj) in columns.iter().zip(&flatten(&message)) {
                         let mj = f32x8::splat(mj);
                         for (zv, &c) in z.iter_mut().zip(column) {
@@ -204,7 +204,7 @@ impl<'a, const V: usize> Step<'a, V> {
         let mut p = [[f32x8::ZERO; V]; 8];
         if let Some(q) = self.q {
             for slicer in &self.slicers {
-                slicer.add_messages8(i0, &mut p, |i| self.q_row(q, i));
+                slicer.add_messages(i0, &mut p, |i| self.q_row(q, i));
             }
         }
         p.map(|p| potts_energies(&p, a))
@@ -222,7 +222,7 @@ impl<'a, const V: usize> Step<'a, V> {
         let l = self.crf.classes;
         for (slicer, product) in self.slicers.iter().zip(&self.combined_blocks) {
             let mut messages = [[f32x8::ZERO; V]; 8];
-            slicer.add_messages8(i0, &mut messages, |i| self.q_row(q, i));
+            slicer.add_messages(i0, &mut messages, |i| self.q_row(q, i));
             let messages = simd::transpose_rows(&messages);
             let messages = &messages.as_flattened()[..l];
             for (block, (z_block, rows)) in z.iter_mut().zip(product.chunks_exact(8 * l)).enumerate() {
