@@ -330,13 +330,9 @@ impl DenseCrf {
             return Ok((crate::interleaved_to_planar(&q, l), labels));
         }
         let (mut q_planar, mut labels) = (vec![0f32; unary.len()], vec![0i32; n]);
+        let blocked = padded::blocked_energies(unary, l);
         let last = Marginals::Planar { q: &mut q_planar, labels: &mut labels };
-        if iterations == 0 {
-            self.padded_inference(Energies::Planar(unary), 0, last);
-        } else {
-            let blocked = padded::blocked_energies(unary, l);
-            self.padded_inference(Energies::Blocked(&blocked), iterations, last);
-        }
+        self.padded_inference(Energies::Blocked(&blocked), iterations, last);
         Ok((q_planar, labels))
     }
 

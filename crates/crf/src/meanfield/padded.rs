@@ -16,12 +16,11 @@ use crate::simd::{self, Columns, Row};
 pub(super) enum Energies<'a> {
     /// n × L, pixel-major.
     Interleaved(&'a [f32]),
-    /// L × n, class-major.
-    Planar(&'a [f32]),
     /// Eight pixels' energies per class vector, `[group][class][lane]` for pixel 8 group + lane (the last group's
     /// missing pixels zero): the layout of the eight-pixel update's columns, read as one sequential stream with
-    /// no transposes. [`blocked_energies`] makes it once per inference. (Planar energies are 23 streams a plane
-    /// apart, eight values from each per eight pixels: their loads took half of the update's own time at 640×480.)
+    /// no transposes. [`blocked_energies`] makes it from planar energies once per inference. (Read in place, the
+    /// planes are 23 streams a plane apart, eight values from each per eight pixels: their loads took half of the
+    /// update's own time at 640×480.)
     Blocked(&'a [f32]),
 }
 
@@ -271,19 +270,11 @@ impl<'a, const V: usize> Step<'a, V> {
                 }
                 columns
             };
-            match unary {
-                Energies::Planar(u) => {
-                    for (c, z) in columns.as_flattened_mut()[..l].iter_mut().enumerate() {
-                        *z -= simd::load_row::<1>(u, c * n + i0)[0];
-                    }
+            if let Energies::Blocked(u) = unary {
+                let group = &u[i0 * l..(i0 + 8) * l];
+                for (z, &uv) in columns.as_flattened_mut()[..l].iter_mut().zip(group.as_chunks::<8>().0) {
+                    *z -= f32x8::new(uv);
                 }
-                Energies::Blocked(u) => {
-                    let group = &u[i0 * l..(i0 + 8) * l];
-                    for (z, &uv) in columns.as_flattened_mut()[..l].iter_mut().zip(group.as_chunks::<8>().0) {
-                        *z -= f32x8::new(uv);
-                    }
-                }
-                Energies::Interleaved(_) => {}
             }
             simd::softmax_columns(&mut columns, l);
             match &mut out {
@@ -308,13 +299,6 @@ impl<'a, const V: usize> Step<'a, V> {
             let mut z = self.pairwise(i);
             let u_i = match unary {
                 Energies::Interleaved(u) => simd::load_row::<V>(u, i * l),
-                Energies::Planar(u) => {
-                    let mut values = [0f32; 32];
-                    for (c, v) in values.iter_mut().enumerate().take(l) {
-                        *v = u[c * n + i];
-                    }
-                    simd::load_row::<V>(&values, 0)
-                }
                 Energies::Blocked(u) => {
                     let group = &u[(i / 8) * 8 * l..];
                     let mut values = [0f32; 32];
