@@ -31,6 +31,9 @@ const PATH_SET_AXES: usize = 7;
 /// Pixels per parallel task of the per-pixel passes.
 const PIXELS_PER_TASK: usize = 4096;
 
+/// Points per parallel task of the generic filter's blur and slice.
+const SLICE_BLOCK: usize = 512;
+
 /// A pixel's `K_ii = α Σ_{r ≤ s} b_r b_s P_rs` from its barycentric weights `b` (d + 1) and its simplex's path
 /// weights `paths` in block order: for each vertex r its own paths, then the paths between r and each later vertex
 /// s (both ways).
@@ -509,11 +512,23 @@ impl Lattice {
         assert_eq!(out.len(), self.n * channels, "output must hold n × channels values"); // caller invariant
         self.splat_blur(input, channels, reverse, scaling.input, workspace);
         let filtered = workspace.filtered(channels);
-        let slices = out.par_chunks_mut(channels).with_min_len(512).enumerate();
+        // Blocks of points per task: one rayon item per point cost more than a one-channel slice itself.
+        fn points<T>(b: usize, block: &mut [T], channels: usize, slice: impl Fn(usize, &mut [T])) {
+            for (k, o) in block.chunks_exact_mut(channels).enumerate() {
+                slice(b * SLICE_BLOCK + k, o);
+            }
+        }
+        let blocks = out.par_chunks_mut(channels * SLICE_BLOCK).enumerate();
         match channels {
-            1 => slices.for_each(|(i, o)| self.slice_point::<T, 1>(&filtered, i, o, input, scaling)),
-            23 => slices.for_each(|(i, o)| self.slice_point::<T, 23>(&filtered, i, o, input, scaling)),
-            _ => slices.for_each(|(i, o)| self.slice_point::<T, 0>(&filtered, i, o, input, scaling)),
+            1 => blocks.for_each(|(b, block)| {
+                points(b, block, 1, |i, o| self.slice_point::<T, 1>(&filtered, i, o, input, scaling))
+            }),
+            23 => blocks.for_each(|(b, block)| {
+                points(b, block, 23, |i, o| self.slice_point::<T, 23>(&filtered, i, o, input, scaling))
+            }),
+            _ => blocks.for_each(|(b, block)| {
+                points(b, block, channels, |i, o| self.slice_point::<T, 0>(&filtered, i, o, input, scaling))
+            }),
         }
     }
 
@@ -578,12 +593,16 @@ impl Lattice {
             let j = if reverse { d - step } else { step };
             let neighbours = &self.neighbours[j * m..(j + 1) * m];
             let old = &values;
-            next.par_chunks_mut(c).with_min_len(512).zip(neighbours.par_iter()).enumerate().for_each(
-                |(p, (acc, pair))| {
-                    acc.copy_from_slice(&old[p * c..p * c + c]);
-                    for &q in pair {
-                        if q != NONE {
-                            axpy_fixed::<T, C>(acc, half, &old[q as usize * c..q as usize * c + c]);
+            // Blocks of points per task, as the slice's.
+            next.par_chunks_mut(c * SLICE_BLOCK).zip(neighbours.par_chunks(SLICE_BLOCK)).enumerate().for_each(
+                |(b, (out, pairs))| {
+                    for (k, (acc, pair)) in out.chunks_exact_mut(c).zip(pairs).enumerate() {
+                        let p = b * SLICE_BLOCK + k;
+                        acc.copy_from_slice(&old[p * c..p * c + c]);
+                        for &q in pair {
+                            if q != NONE {
+                                axpy_fixed::<T, C>(acc, half, &old[q as usize * c..q as usize * c + c]);
+                            }
                         }
                     }
                 },
@@ -763,6 +782,20 @@ fn elevation_scales(d: usize) -> [f32; MAX_DIM + 1] {
     scales
 }
 
+/// Feature `f` (d values) elevated onto the hyperplane of zero coordinate sum in d + 1 dimensions.
+#[inline(always)]
+fn elevate(f: &[f32], d: usize, scales: &[f32; MAX_DIM + 1]) -> [f32; MAX_DIM + 1] {
+    let mut elevated = [0f32; MAX_DIM + 1];
+    let mut sum = 0f32;
+    for j in (1..=d).rev() {
+        let cf = f[j - 1] * scales[j];
+        elevated[j] = sum - j as f32 * cf;
+        sum += cf;
+    }
+    elevated[0] = sum;
+    elevated
+}
+
 /// The d + 1 lattice points of the simplex enclosing feature `f` into `keys`, their barycentric weights into
 /// `weights`, and for k = 0..=d into `steps` the axis along which vertex k + 1 is one `n2` blur step from vertex k.
 /// `D` is the dimension when fixed at compile time, 0 when only `dim` knows it.
@@ -777,15 +810,7 @@ fn simplex<const D: usize, const W: usize>(
     steps: &mut [u8],
 ) -> Result<(), CrfError> {
     let d = if D == 0 { dim } else { D };
-    // Elevate onto the hyperplane of zero coordinate sum.
-    let mut elevated = [0f32; MAX_DIM + 1];
-    let mut sum = 0f32;
-    for j in (1..=d).rev() {
-        let cf = f[j - 1] * scales[j];
-        elevated[j] = sum - j as f32 * cf;
-        sum += cf;
-    }
-    elevated[0] = sum;
+    let elevated = elevate(f, d, scales);
     // The nearest remainder-0 lattice point, by rounding.
     let down = 1.0 / (d as f32 + 1.0);
     let up = d as f32 + 1.0;
@@ -793,9 +818,11 @@ fn simplex<const D: usize, const W: usize>(
     let mut total = 0i32;
     for i in 0..=d {
         let v = down * elevated[i];
-        let (hi, lo) = (v.ceil() * up, v.floor() * up);
-        rem0[i] = if hi - elevated[i] < elevated[i] - lo { hi } else { lo };
-        total += (rem0[i] * down).round() as i32;
+        let (hi, lo) = (v.ceil(), v.floor());
+        // The multiple of d + 1 as its factor k: the sum of the factors is the point's distance off the plane.
+        let k = if hi * up - elevated[i] < elevated[i] - lo * up { hi } else { lo };
+        rem0[i] = k * up;
+        total += k as i32;
     }
     // Rank of each coordinate's remainder (the permutation that names the simplex).
     let mut rank = [0i32; MAX_DIM + 1];
@@ -834,22 +861,32 @@ fn simplex<const D: usize, const W: usize>(
             rem0[..=d].iter().fold(0f32, |m, c| m.max(c.abs()))
         )));
     }
-    for remainder in 0..=d {
-        let mut words = [0u64; W];
-        for i in 0..d {
-            // The canonical simplex's vertex `remainder`, permuted by rank.
-            // Minus d + 1 where the rank exceeds d − remainder, in integer arithmetic: as a comparison the compiler
-            // made it a branch, mispredicted on most pixels (40% of the construction's mispredictions).
-            let wraps = ((d - remainder) as i32 - rank[i]) >> 31;
-            let coordinate = (rem0[i] as i32 + remainder as i32 + wraps * (d as i32 + 1)) as i16;
-            words[i / 4] |= (coordinate as u16 as u64) << (16 * (i % 4));
-        }
-        keys[remainder] = Key(words);
-        weights[remainder] = bary[remainder];
-    }
     // Vertex k + 1 − vertex k is +1 on every coordinate but −d on the one of rank d − k: an n2 step along it.
     for (i, &r) in rank.iter().enumerate().take(d + 1) {
         steps[d - r as usize] = i as u8;
+    }
+    // The canonical simplex's vertices permuted by rank, one from the other by those steps: vertex 0 is the
+    // remainder-0 point, and each next one adds 1 to every coordinate and takes d + 1 off the coordinate of the
+    // step. The first d coordinates as the lanes of the key's words (little-endian), in 16-bit wrapping arithmetic:
+    // written coordinate by coordinate (`rem0 + k − (d + 1)` where the rank exceeds d − k) and packed into the
+    // words, the vertices had been a third of the simplex's instructions.
+    let mut lanes = [0u16; MAX_DIM];
+    let mut ones = [0u16; MAX_DIM];
+    for i in 0..d {
+        lanes[i] = rem0[i] as i32 as u16;
+        ones[i] = 1;
+    }
+    for k in 0..=d {
+        let words: [[u8; 8]; MAX_DIM / 4] = bytemuck::cast(lanes.map(u16::to_le));
+        keys[k] = Key(std::array::from_fn(|w| u64::from_le_bytes(words[w])));
+        weights[k] = bary[k];
+        for (lane, one) in lanes.iter_mut().zip(ones) {
+            *lane = lane.wrapping_add(one);
+        }
+        let axis = steps[k] as usize;
+        if axis < d {
+            lanes[axis] = lanes[axis].wrapping_sub(d as u16 + 1);
+        }
     }
     Ok(())
 }
@@ -884,6 +921,38 @@ mod tests {
             let differ = fast.iter().zip(&walks).filter(|(a, b)| a.to_bits() != b.to_bits()).count();
             assert_eq!(differ, 0, "d = {d}: {differ} of {} pixels differ", fast.len());
             assert!(fast.iter().all(|w| *w > 0.0 && w.is_finite()), "d = {d}");
+        }
+    }
+
+    #[test]
+    fn simplex_vertices_are_lattice_points_whose_weighted_sum_is_the_elevated_feature() {
+        // Vertex k of the enclosing simplex is a remainder-k point (every coordinate ≡ k mod d + 1, the last one
+        // implied by the zero sum), and its barycentric weights rebuild the elevated feature from the vertices.
+        for d in [1usize, 2, 3, 5, 6, 8, 16] {
+            let (v, scales) = (d + 1, elevation_scales(d));
+            let noise = crate::testing::uniform_f32(40 + d as u64, 300 * d);
+            for f in noise.chunks_exact(d).map(|f| f.iter().map(|x| 40.0 * x - 20.0).collect::<Vec<f32>>()) {
+                let mut keys = [Key::<4>([0; 4]); MAX_DIM + 1];
+                let (mut weights, mut steps) = ([0f32; MAX_DIM + 1], [0u8; MAX_DIM + 1]);
+                simplex::<0, 4>(&f, d, &scales, &mut keys[..v], &mut weights[..v], &mut steps[..v]).unwrap();
+                let elevated = elevate(&f, d, &scales);
+                let mut rebuilt = [0f64; MAX_DIM + 1];
+                for (k, (key, &b)) in keys[..v].iter().zip(&weights[..v]).enumerate() {
+                    let mut c: Vec<i64> = key.coords(d)[..d].iter().map(|&x| x as i64).collect();
+                    c.push(-c.iter().sum::<i64>());
+                    for (i, &x) in c.iter().enumerate() {
+                        assert_eq!(x.rem_euclid(v as i64), k as i64, "d = {d}, vertex {k}, coordinate {i}: {c:?}");
+                        rebuilt[i] += b as f64 * x as f64;
+                    }
+                    assert!(b > -1e-5, "d = {d}: weight {b}");
+                }
+                let total: f32 = weights[..v].iter().sum();
+                assert!((total - 1.0).abs() < 1e-4, "d = {d}: weights sum to {total}");
+                for i in 0..v {
+                    let err = (rebuilt[i] - elevated[i] as f64).abs();
+                    assert!(err < 1e-3 * (1.0 + elevated[i].abs() as f64), "d = {d}, coordinate {i}: {err}");
+                }
+            }
         }
     }
 

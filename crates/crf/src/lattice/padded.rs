@@ -170,10 +170,16 @@ impl<'a, const V: usize> Slicer<'a, V> {
     #[inline(always)]
     fn add_message_of<const R: usize>(&self, i: usize, acc: &mut Row<V>, q: &impl Fn(usize) -> Row<V>) {
         let scale = self.weight * self.scaling.output.map_or(1.0, |f| f[i]);
-        self.lattice.interpolate_into::<V, R>(self.values, i, self.alpha * scale, acc);
+        // Summed in registers and added once: accumulated into `acc` itself (the caller's array, in memory), each
+        // vertex's multiply-adds stored and reloaded it.
+        let mut sum = [f32x8::ZERO; V];
+        self.lattice.interpolate_into::<V, R>(self.values, i, self.alpha * scale, &mut sum);
         if let Some(w) = self.scaling.subtract_self {
             let s_in = self.scaling.input.map_or(1.0, |f| f[i]);
-            axpy_row(acc, -(w[i] * s_in * scale), &q(i));
+            axpy_row(&mut sum, -(w[i] * s_in * scale), &q(i));
+        }
+        for (a, s) in acc.iter_mut().zip(sum) {
+            *a += s;
         }
     }
 }
