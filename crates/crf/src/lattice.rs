@@ -16,6 +16,7 @@ use crate::real::Real;
 use crate::CrfError;
 
 mod padded;
+mod simplex8;
 pub use padded::PaddedWorkspace;
 pub(crate) use padded::Slicer;
 
@@ -23,6 +24,9 @@ pub(crate) use padded::Slicer;
 pub const MAX_DIM: usize = 16;
 
 const NONE: u32 = u32::MAX;
+
+/// The largest remainder-0 coordinate a key holds: its 16-bit lanes, less the d + 1 added along a simplex.
+const KEY_RANGE: f32 = (i16::MAX - MAX_DIM as i16 - 1) as f32;
 
 /// Axis counts d + 1 up to this have their path sets in one u128 per point and direction (2^(d+1) masks): feature
 /// dimensions up to 6, every kernel of the system; larger ones walk the paths.
@@ -752,21 +756,43 @@ fn number_piece<const D: usize, const W: usize>(
     let v = d + 1;
     let mut index = KeyMap::<W>::default();
     let mut keys = Vec::new();
-    let mut corners = [Key::<W>([0; W]); MAX_DIM + 1];
+    let mut corners = [[Key::<W>([0; W]); MAX_DIM + 1]; simplex8::POINTS];
     let mut previous = [(Key::<W>([0; W]), NONE); MAX_DIM + 1];
-    for (i, f) in features.chunks_exact(d).enumerate() {
-        let e = i * v;
-        simplex::<D, W>(f, d, scales, &mut corners[..v], &mut weight[e..e + v], &mut axes[e..e + v])?;
-        for (r, (&key, last)) in corners[..v].iter().zip(previous.iter_mut()).enumerate() {
-            if last.1 == NONE || last.0 != key {
-                let next = keys.len() as u32;
-                let number = *index.entry(key).or_insert_with(|| {
-                    keys.push(key);
-                    next
-                });
-                *last = (key, number);
+    let n = features.len() / d;
+    let mut i = 0;
+    while i < n {
+        // Eight points' simplices at once where the dimension is fixed; one by one at the end, and where a point
+        // is out of range (for its error).
+        let group = simplex8::POINTS.min(n - i);
+        let (e, f) = (i * v, &features[i * d..(i + group) * d]);
+        let eight = D != 0
+            && group == simplex8::POINTS
+            && simplex8::simplices::<D, W>(
+                f,
+                scales,
+                &mut corners,
+                &mut weight[e..e + group * v],
+                &mut axes[e..e + group * v],
+            );
+        if !eight {
+            for (p, f) in f.chunks_exact(d).enumerate() {
+                let e = e + p * v;
+                simplex::<D, W>(f, d, scales, &mut corners[p][..v], &mut weight[e..e + v], &mut axes[e..e + v])?;
             }
-            vertex[e + r] = last.1;
+        }
+        for corners in &corners[..group] {
+            for (r, (&key, last)) in corners[..v].iter().zip(previous.iter_mut()).enumerate() {
+                if last.1 == NONE || last.0 != key {
+                    let next = keys.len() as u32;
+                    let number = *index.entry(key).or_insert_with(|| {
+                        keys.push(key);
+                        next
+                    });
+                    *last = (key, number);
+                }
+                vertex[i * v + r] = last.1;
+            }
+            i += 1;
         }
     }
     Ok(keys)
@@ -855,7 +881,7 @@ fn simplex<const D: usize, const W: usize>(
         bary[d - r + 1] -= v;
     }
     bary[0] += 1.0 + bary[d + 1];
-    if rem0[..=d].iter().any(|c| c.abs() > (i16::MAX - MAX_DIM as i16 - 1) as f32) {
+    if rem0[..=d].iter().any(|c| c.abs() > KEY_RANGE) {
         return Err(CrfError::Invalid(format!(
             "feature values too large for the lattice ({}); divide positions by their sigma",
             rem0[..=d].iter().fold(0f32, |m, c| m.max(c.abs()))
@@ -865,30 +891,38 @@ fn simplex<const D: usize, const W: usize>(
     for (i, &r) in rank.iter().enumerate().take(d + 1) {
         steps[d - r as usize] = i as u8;
     }
-    // The canonical simplex's vertices permuted by rank, one from the other by those steps: vertex 0 is the
-    // remainder-0 point, and each next one adds 1 to every coordinate and takes d + 1 off the coordinate of the
-    // step. The first d coordinates as the lanes of the key's words (little-endian), in 16-bit wrapping arithmetic:
-    // written coordinate by coordinate (`rem0 + k − (d + 1)` where the rank exceeds d − k) and packed into the
-    // words, the vertices had been a third of the simplex's instructions.
     let mut lanes = [0u16; MAX_DIM];
-    let mut ones = [0u16; MAX_DIM];
     for i in 0..d {
         lanes[i] = rem0[i] as i32 as u16;
-        ones[i] = 1;
     }
-    for k in 0..=d {
+    for (weight, &b) in weights.iter_mut().zip(&bary) {
+        *weight = b;
+    }
+    vertex_keys(lanes, d, steps, keys);
+    Ok(())
+}
+
+/// The simplex's vertices into `keys` (d + 1): the canonical simplex's vertices permuted by rank, one from the other
+/// by the `steps` of [`simplex`]. Vertex 0 is the remainder-0 point (its first d coordinates in `lanes`, 16-bit
+/// wrapping), and each next one adds 1 to every coordinate and takes d + 1 off the coordinate of the step. The
+/// coordinates are the lanes of the key's words (little-endian): written coordinate by coordinate
+/// (`rem0 + k − (d + 1)` where the rank exceeds d − k) and packed into the words, the vertices had been a third of
+/// the simplex's instructions.
+#[inline(always)]
+fn vertex_keys<const W: usize>(mut lanes: [u16; MAX_DIM], d: usize, steps: &[u8], keys: &mut [Key<W>]) {
+    let mut ones = [0u16; MAX_DIM];
+    ones[..d].fill(1);
+    for (key, &step) in keys.iter_mut().zip(steps).take(d + 1) {
         let words: [[u8; 8]; MAX_DIM / 4] = bytemuck::cast(lanes.map(u16::to_le));
-        keys[k] = Key(std::array::from_fn(|w| u64::from_le_bytes(words[w])));
-        weights[k] = bary[k];
+        *key = Key(std::array::from_fn(|w| u64::from_le_bytes(words[w])));
         for (lane, one) in lanes.iter_mut().zip(ones) {
             *lane = lane.wrapping_add(one);
         }
-        let axis = steps[k] as usize;
+        let axis = step as usize;
         if axis < d {
             lanes[axis] = lanes[axis].wrapping_sub(d as u16 + 1);
         }
     }
-    Ok(())
 }
 
 #[cfg(test)]
