@@ -48,7 +48,7 @@ impl Kernel {
     ) -> Result<Self, CrfError> {
         let lattice = Lattice::new(features, dim)?;
         let n = lattice.len();
-        let mut ones = lattice.filter(&vec![1.0f32; n], 1, false);
+        let mut ones = lattice.filter_ones();
         let self_weight = if exclude_self { lattice.self_weights() } else { Vec::new() };
         // A pixel alone in feature space keeps, once its own weight is out, only the rounding of the lattice sums
         // (about 1e-6 of them): normalising by that amplified rounding noise by up to 1e20 and gave such pixels

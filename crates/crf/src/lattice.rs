@@ -501,6 +501,58 @@ impl Lattice {
         out
     }
 
+    /// [`Lattice::filter`] of an image of ones (the normalisers' `K 1`), with the same operations in the same order
+    /// and so the same values, but without the generic filter's per-value slicing: for one channel that had been a
+    /// third of a kernel's construction.
+    pub fn filter_ones(&self) -> Vec<f32> {
+        let (d, m, n, v) = (self.d, self.m, self.n, self.d + 1);
+        let parts = rayon::current_num_threads().max(1);
+        let chunk = n.div_ceil(parts);
+        let partial: Vec<Vec<f32>> = (0..parts)
+            .into_par_iter()
+            .map(|t| {
+                let mut buffer = vec![0f32; m];
+                let points = (t * chunk).min(n)..((t + 1) * chunk).min(n);
+                let (vertices, weights) =
+                    (&self.vertex[points.start * v..points.end * v], &self.weight[points.start * v..points.end * v]);
+                for (&p, &b) in vertices.iter().zip(weights) {
+                    buffer[p as usize] += b;
+                }
+                buffer
+            })
+            .collect();
+        let (mut values, mut next) = (vec![0f32; m], vec![0f32; m]);
+        sum_partials(&mut values, &partial);
+        for j in 0..=d {
+            let neighbours = &self.neighbours[j * m..(j + 1) * m];
+            next.par_chunks_mut(SLICE_BLOCK).zip(neighbours.par_chunks(SLICE_BLOCK)).enumerate().for_each(
+                |(b, (out, pairs))| {
+                    for (k, (acc, pair)) in out.iter_mut().zip(pairs).enumerate() {
+                        *acc = values[b * SLICE_BLOCK + k];
+                        for &q in pair {
+                            if q != NONE {
+                                *acc += 0.5 * values[q as usize];
+                            }
+                        }
+                    }
+                },
+            );
+            std::mem::swap(&mut values, &mut next);
+        }
+        let scale = (1.0 / (1.0 + 2f64.powi(-(d as i32)))) as f32;
+        let mut out = vec![0f32; n];
+        out.par_chunks_mut(SLICE_BLOCK).enumerate().for_each(|(b, block)| {
+            for (k, o) in block.iter_mut().enumerate() {
+                let e = (b * SLICE_BLOCK + k) * v;
+                *o = self.vertex[e..e + v]
+                    .iter()
+                    .zip(&self.weight[e..e + v])
+                    .fold(0.0, |acc, (&p, &w)| acc + w * scale * values[p as usize]);
+            }
+        });
+        out
+    }
+
     /// `out = s_out ⊙ (K (s_in ⊙ x) − w_self ⊙ s_in ⊙ x)` with the optional per-point factors of `scaling` folded
     /// into the splat and slice, reusing `workspace`'s buffers (mean-field calls this every iteration; separate
     /// scaling passes and fresh lattice-sized buffers cost as much as the filtering itself).
@@ -986,6 +1038,20 @@ mod tests {
                     let err = (rebuilt[i] - elevated[i] as f64).abs();
                     assert!(err < 1e-3 * (1.0 + elevated[i].abs() as f64), "d = {d}, coordinate {i}: {err}");
                 }
+            }
+        }
+    }
+
+    #[test]
+    fn the_filter_of_ones_equals_the_generic_filter_bit_for_bit() {
+        for (d, f) in [(5, features(20_000)), (2, crate::kernel::position_features(90, 70, 1.7))] {
+            let lattice = Lattice::new(&f, d).unwrap();
+            for threads in [1, 2, 3] {
+                let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
+                let (fast, generic) =
+                    pool.install(|| (lattice.filter_ones(), lattice.filter(&vec![1.0f32; lattice.len()], 1, false)));
+                let differ = fast.iter().zip(&generic).filter(|(a, b)| a.to_bits() != b.to_bits()).count();
+                assert_eq!(differ, 0, "d = {d}, {threads} threads: {differ} of {} values differ", fast.len());
             }
         }
     }

@@ -74,7 +74,11 @@ pub(super) fn simplices<const D: usize, const W: usize>(
     }
     // Barycentric coordinates: slot s takes +v of the coordinate of rank D − s and −v of that of rank D − s + 1
     // (the ranks are a permutation: one each), as the scalar code's two scattered updates leave it.
-    let value: [f32x8; MAX_DIM + 1] = std::array::from_fn(|i| (elevated[i] - rem0[i]) * down);
+    // (Loops to D, not maps of whole MAX_DIM + 1 arrays: those were memcpy calls of half a kilobyte.)
+    let mut value = [f32x8::ZERO; MAX_DIM + 1];
+    for i in 0..=D {
+        value[i] = (elevated[i] - rem0[i]) * down;
+    }
     let of_rank = |r: i32| {
         let r = i32x8::splat(r);
         (0..=D).fold(f32x8::ZERO, |acc, i| {
@@ -87,25 +91,25 @@ pub(super) fn simplices<const D: usize, const W: usize>(
         bary[s] = of_rank((D - s) as i32) - of_rank((D - s + 1) as i32);
     }
     bary[0] = of_rank(D as i32) + (f32x8::ONE + (f32x8::ZERO - of_rank(0)));
-    // Vertex k + 1 − vertex k is +1 on every coordinate but −d on the one of rank D − k.
-    let step: [i32x8; MAX_DIM + 1] = std::array::from_fn(|k| {
+    for k in 0..v {
+        // Vertex k + 1 − vertex k is +1 on every coordinate but −d on the one of rank D − k.
         let r = i32x8::splat(D as i32 - k as i32);
-        (0..=D).fold(i32x8::ZERO, |acc, i| rank[i].simd_eq(r).select(i32x8::splat(i as i32), acc))
-    });
-    let bary = bary.map(f32x8::to_array);
-    let step = step.map(i32x8::to_array);
-    let origin = rem0.map(|c| c.fast_round_int().to_array());
+        let step = (0..=D).fold(i32x8::ZERO, |acc, i| rank[i].simd_eq(r).select(i32x8::splat(i as i32), acc));
+        let (b, step) = (bary[k].to_array(), step.to_array());
+        for p in 0..POINTS {
+            weights[p * v + k] = b[p];
+            steps[p * v + k] = step[p] as u8;
+        }
+    }
+    let mut origin = [[0u16; MAX_DIM]; POINTS];
+    for i in 0..D {
+        let c = rem0[i].fast_round_int().to_array();
+        for p in 0..POINTS {
+            origin[p][i] = c[p] as u16;
+        }
+    }
     for (p, keys) in keys.iter_mut().enumerate() {
-        let (w, s) = (&mut weights[p * v..p * v + v], &mut steps[p * v..p * v + v]);
-        for k in 0..v {
-            w[k] = bary[k][p];
-            s[k] = step[k][p] as u8;
-        }
-        let mut lanes = [0u16; MAX_DIM];
-        for i in 0..D {
-            lanes[i] = origin[i][p] as u16;
-        }
-        vertex_keys(lanes, D, s, &mut keys[..v]);
+        vertex_keys(origin[p], D, &steps[p * v..p * v + v], &mut keys[..v]);
     }
     true
 }
