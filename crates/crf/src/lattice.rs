@@ -503,7 +503,7 @@ impl Lattice {
 
     /// [`Lattice::filter`] of an image of ones (the normalisers' `K 1`), with the same operations in the same order
     /// and so the same values, but without the generic filter's per-value slicing: for one channel that had been a
-    /// third of a kernel's construction.
+    /// sixth of the instructions of building pydensecrf's two kernels at 640×480.
     pub fn filter_ones(&self) -> Vec<f32> {
         let (d, m, n, v) = (self.d, self.m, self.n, self.d + 1);
         let parts = rayon::current_num_threads().max(1);

@@ -1,7 +1,7 @@
 //! The enclosing simplices of eight points at once, one point per lane: [`super::simplex`]'s operations in the
 //! same order on `f32x8`/`i32x8`, so every lane gets the scalar function's values bit for bit. Point by point, the
 //! comparisons of the ranking, the scatter of the barycentric weights by rank and the float-to-integer conversions
-//! were most of a lattice's construction (about 340 instructions per pixel at d = 5).
+//! were most of the simplex, itself about a third of the instructions of building a lattice.
 
 use wide::{f32x8, i32x8};
 
