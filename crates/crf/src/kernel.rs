@@ -53,7 +53,9 @@ impl Kernel {
         // A pixel alone in feature space keeps, once its own weight is out, only the rounding of the lattice sums
         // (about 1e-6 of them): normalising by that amplified rounding noise by up to 1e20 and gave such pixels
         // arbitrary labels that differed between two orderings of the same sums. Below a thousandth of its total
-        // weight a pixel has no neighbours: it sends and receives no messages (normaliser 0).
+        // weight a pixel has no neighbours: it receives no messages (normaliser 0), and with symmetric normalisation,
+        // which scales the input too, sends none either (divide-by-ones still splats its value with those tiny
+        // weights).
         for (v, w) in ones.iter_mut().zip(&self_weight) {
             let rest = *v - w;
             *v = if rest > ISOLATED * *v { rest } else { 0.0 };

@@ -25,8 +25,18 @@ pub const MAX_DIM: usize = 16;
 
 const NONE: u32 = u32::MAX;
 
-/// The largest remainder-0 coordinate a key holds: its 16-bit lanes, less the d + 1 added along a simplex.
-const KEY_RANGE: f32 = (i16::MAX - MAX_DIM as i16 - 1) as f32;
+/// The largest remainder-0 coordinate a key holds: its 16-bit lanes, less the d + 1 added along a simplex and the
+/// d more of the blur's neighbour lookup (so that no lookup wraps a lane onto a point at the other end).
+const KEY_RANGE: f32 = (i16::MAX - 2 * MAX_DIM as i16 - 1) as f32;
+
+/// The largest elevated coordinate the rounding takes: one step of d + 1 beyond the keys' range, where the nearest
+/// remainder-0 point may still be in range.
+const ELEVATED_RANGE: f32 = KEY_RANGE + MAX_DIM as f32 + 1.0;
+
+/// The error for a feature whose lattice coordinates (largest magnitude `value`) leave the keys' range.
+fn too_large(value: f32) -> CrfError {
+    CrfError::Invalid(format!("feature values too large for the lattice ({value}); divide positions by their sigma"))
+}
 
 /// Axis counts d + 1 up to this have their path sets in one u128 per point and direction (2^(d+1) masks): feature
 /// dimensions up to 6, every kernel of the system; larger ones walk the paths.
@@ -889,6 +899,11 @@ fn simplex<const D: usize, const W: usize>(
 ) -> Result<(), CrfError> {
     let d = if D == 0 { dim } else { D };
     let elevated = elevate(f, d, scales);
+    // Refused before the rounding: far outside the keys' range the factors' sum overflows and rounding errors
+    // drift the ranks out of 0..=d. (Infinite and NaN coordinates are refused too.)
+    if let Some(c) = elevated[..=d].iter().find(|c| c.is_nan() || c.abs() > ELEVATED_RANGE) {
+        return Err(too_large(c.abs()));
+    }
     // The nearest remainder-0 lattice point, by rounding.
     let down = 1.0 / (d as f32 + 1.0);
     let up = d as f32 + 1.0;
@@ -934,10 +949,7 @@ fn simplex<const D: usize, const W: usize>(
     }
     bary[0] += 1.0 + bary[d + 1];
     if rem0[..=d].iter().any(|c| c.abs() > KEY_RANGE) {
-        return Err(CrfError::Invalid(format!(
-            "feature values too large for the lattice ({}); divide positions by their sigma",
-            rem0[..=d].iter().fold(0f32, |m, c| m.max(c.abs()))
-        )));
+        return Err(too_large(rem0[..=d].iter().fold(0f32, |m, c| m.max(c.abs()))));
     }
     // Vertex k + 1 − vertex k is +1 on every coordinate but −d on the one of rank d − k: an n2 step along it.
     for (i, &r) in rank.iter().enumerate().take(d + 1) {

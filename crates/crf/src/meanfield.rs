@@ -39,6 +39,9 @@ enum Structure {
 impl ClassMatrix {
     /// From row-major values.
     pub fn new(classes: usize, values: Vec<f64>) -> Result<Self, CrfError> {
+        if classes == 0 {
+            return Err(CrfError::Invalid("class matrix of 0 classes".into()));
+        }
         if values.len() != classes * classes {
             return Err(CrfError::Invalid(format!(
                 "class matrix needs {} values, has {}",
@@ -242,7 +245,9 @@ impl DenseCrf {
         &self.compatibility
     }
 
-    fn check_unary<T: Real>(&self, unary: &[T]) -> Result<(), CrfError> {
+    /// Checks the energies' length and values; `planar` says their layout (`[label][pixel]`, else
+    /// `[pixel][label]`), for the position a non-finite value is reported at.
+    fn check_unary<T: Real>(&self, unary: &[T], planar: bool) -> Result<(), CrfError> {
         let l = self.classes;
         if !unary.len().is_multiple_of(l) || (self.pixels > 0 && unary.len() != self.pixels * l) {
             return Err(CrfError::Invalid(format!(
@@ -254,7 +259,9 @@ impl DenseCrf {
         // In parallel, vectorised (no early exit within a block); the position only when something is wrong.
         let finite = unary.par_chunks(1 << 14).all(|block| block.iter().fold(true, |ok, v| ok & v.is_finite()));
         if let Some(i) = (!finite).then(|| unary.iter().position(|v| !v.is_finite())).flatten() {
-            return Err(CrfError::Invalid(format!("unary of pixel {} label {} is not finite", i / l, i % l)));
+            let n = unary.len() / l;
+            let (pixel, label) = if planar { (i % n, i / n) } else { (i / l, i % l) };
+            return Err(CrfError::Invalid(format!("unary of pixel {pixel} label {label} is not finite")));
         }
         Ok(())
     }
@@ -281,7 +288,7 @@ impl DenseCrf {
 
     /// Runs `iterations` mean-field steps from `unary` (n × L energies, pixel-major); returns every Q.
     pub fn forward<T: Real>(&self, unary: &[T], iterations: usize) -> Result<MeanFieldTrace<T>, CrfError> {
-        self.check_unary(unary)?;
+        self.check_unary(unary, false)?;
         let mut qs = Vec::with_capacity(iterations + 1);
         let mut q = initial_marginals(unary, self.classes);
         let mut state = IterationState::new(self.terms.len());
@@ -296,7 +303,7 @@ impl DenseCrf {
 
     /// The marginals after `iterations` steps, keeping only two buffers (inference without a backward pass).
     pub fn marginals<T: Real>(&self, unary: &[T], iterations: usize) -> Result<Vec<T>, CrfError> {
-        self.check_unary(unary)?;
+        self.check_unary(unary, false)?;
         if self.classes <= 32 {
             let mut q = vec![T::ZERO; unary.len()];
             if let (Some(u), Some(out)) = (T::as_f32(unary), T::as_f32_mut(&mut q)) {
@@ -321,7 +328,7 @@ impl DenseCrf {
     /// energies reordered once into blocks of eight pixels, and the last one writes planar marginals and labels
     /// directly.
     pub fn infer_planar(&self, unary: &[f32], iterations: usize) -> Result<(Vec<f32>, Vec<i32>), CrfError> {
-        self.check_unary(unary)?;
+        self.check_unary(unary, true)?;
         let l = self.classes;
         let n = unary.len() / l;
         if l > 32 {

@@ -106,7 +106,7 @@ pub(crate) fn tail_mask<const V: usize>(classes: usize) -> f32x8 {
 }
 
 /// The `classes` values at `values[start..]` as a row; padding lanes hold whatever follows (another pixel's
-/// values), or `fill` past the end of `values`. Whole-vector loads where the slice allows.
+/// values), or zero past the end of `values`. Whole-vector loads where the slice allows.
 #[inline(always)]
 pub(crate) fn load_row<const V: usize>(values: &[f32], start: usize) -> Row<V> {
     match values.get(start..start + LANES * V) {

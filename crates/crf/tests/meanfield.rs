@@ -1,6 +1,6 @@
 //! Mean-field inference and its backward pass.
 
-use matfusion_crf::{infer, ClassMatrix, DenseCrf, DenseCrfConfig, Kernel, Normalization, PairwiseTerm};
+use matfusion_crf::{infer, ClassMatrix, DenseCrf, DenseCrfConfig, Kernel, Lattice, Normalization, PairwiseTerm};
 
 fn noise(seed: u64, n: usize) -> Vec<f64> {
     matfusion_crf::testing::uniform(seed, n)
@@ -154,6 +154,55 @@ fn bad_input_is_refused_with_a_reason() {
     assert!(err.contains("not finite") && err.contains("pixel"), "{err}");
     let bad = DenseCrfConfig { srgb: 0.0, ..DenseCrfConfig::default() };
     assert!(bad.build(&rgb, w, h, 2, None).is_err());
+    // Planar energies (`infer`'s layout): index 77 is pixel 77 of label 0.
+    let err = infer(&crf, &unary, 5).unwrap_err().to_string();
+    assert!(err.contains("pixel 77 label 0"), "{err}");
+    unary[77] = 0.5;
+    unary[w * h + 5] = f32::INFINITY;
+    let err = infer(&crf, &unary, 5).unwrap_err().to_string();
+    assert!(err.contains("pixel 5 label 1"), "{err}");
+    assert!(ClassMatrix::new(0, Vec::new()).is_err());
+}
+
+#[test]
+fn features_beyond_the_lattice_keys_are_refused_not_a_panic() {
+    // Colour scales this small put the features near 2.6e8 (rounding there drifts the simplex's ranks), and 1e30
+    // overflows the sum of the rounding's factors: both are errors, in the scalar and the eight-lane code.
+    let tiny_srgb = DenseCrfConfig { srgb: 1e-6, ..DenseCrfConfig::default() };
+    for (w, h) in [(1, 1), (4, 4)] {
+        let rgb = vec![255u8; w * h * 3];
+        let err = tiny_srgb.build(&rgb, w, h, 2, None).unwrap_err().to_string();
+        assert!(err.contains("too large"), "{w}x{h}: {err}");
+    }
+    for d in [2usize, 5] {
+        for n in [1usize, 8, 9] {
+            let err = Lattice::new(&vec![1e30f32; n * d], d).unwrap_err().to_string();
+            assert!(err.contains("too large"), "d = {d}, {n} points: {err}");
+        }
+    }
+}
+
+#[test]
+fn f32_inference_works_on_tiny_images_with_more_threads_than_pixels() {
+    // Each thread splats a contiguous share of the pixels: with 3 or 16 threads a 1×1 or 5×5 image leaves the
+    // last shares empty.
+    for threads in [3usize, 16] {
+        let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
+        for (w, h) in [(1usize, 1usize), (2, 2), (5, 5), (10, 10)] {
+            let rgb: Vec<u8> = noise(3, w * h * 3).iter().map(|v| (v * 255.0) as u8).collect();
+            let l = 3;
+            let unary: Vec<f32> = noise(4, l * w * h).iter().map(|&v| -(0.1 + v as f32).ln()).collect();
+            let (q, labels) = pool.install(|| {
+                let crf = DenseCrfConfig::default().build(&rgb, w, h, l, None).unwrap();
+                infer(&crf, &unary, 5).unwrap()
+            });
+            assert_eq!(labels.len(), w * h);
+            for i in 0..w * h {
+                let total: f32 = (0..l).map(|c| q[c * w * h + i]).sum();
+                assert!((total - 1.0).abs() < 1e-5, "{threads} threads, {w}x{h}, pixel {i}: Q sums to {total}");
+            }
+        }
+    }
 }
 
 /// One mean-field step written out from its definition, with whole message images: `Q¹ = softmax(−U − μ Σ_k W_k

@@ -41,7 +41,8 @@ impl Lattice {
             buffer.clear();
             buffer.resize(m * V, f32x8::ZERO);
             let rows = buffer.as_chunks_mut::<V>().0;
-            let points = t * chunk..((t + 1) * chunk).min(n);
+            // Both ends clamped: with more threads than the image has chunks of points, the last ones are empty.
+            let points = (t * chunk).min(n)..((t + 1) * chunk).min(n);
             match d {
                 2 => self.splat_points::<V, 3>(q, classes, tail, input_scale, points, rows),
                 3 => self.splat_points::<V, 4>(q, classes, tail, input_scale, points, rows),

@@ -5,15 +5,15 @@
 
 use wide::{f32x8, i32x8};
 
-use super::{vertex_keys, Key, KEY_RANGE, MAX_DIM};
+use super::{vertex_keys, Key, ELEVATED_RANGE, KEY_RANGE, MAX_DIM};
 
 /// Lanes per call.
 pub(super) const POINTS: usize = 8;
 
 /// For points p = 0..8 with features `f[p D..(p + 1) D]`: the simplex's vertices into `keys[p][..D + 1]`, its
 /// barycentric weights into `weights[p (D + 1)..]` and its steps into `steps[p (D + 1)..]`, as [`super::simplex`]
-/// gives them. False (and the outputs partly written) when a point's coordinates leave the range of the keys: the
-/// caller then takes these points one by one, for the error of the first.
+/// gives them. False (nothing written) when a point's coordinates leave the range of the keys: the caller then
+/// takes these points one by one, for the error of the first.
 #[allow(clippy::needless_range_loop)] // the index arithmetic follows the scalar code, and the paper's notation
 #[inline(always)]
 pub(super) fn simplices<const D: usize, const W: usize>(
@@ -34,6 +34,11 @@ pub(super) fn simplices<const D: usize, const W: usize>(
         sum += cf;
     }
     elevated[0] = sum;
+    // The scalar code's refusal before the rounding (negated: NaN is refused too).
+    let elevated_limit = f32x8::splat(ELEVATED_RANGE);
+    if elevated[..=D].iter().any(|c| !c.abs().simd_le(elevated_limit).all()) {
+        return false;
+    }
     // The nearest remainder-0 lattice point, by rounding; the factors' sum is the distance off the plane.
     let down = f32x8::splat(1.0 / (D as f32 + 1.0));
     let up = f32x8::splat(D as f32 + 1.0);
