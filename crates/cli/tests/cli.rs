@@ -254,6 +254,10 @@ fn synth_bad_arguments() {
         &matfusion(&["synth", "--frames", "0", "--out", out.to_str().unwrap()]),
         "invalid synth config",
     );
+    assert_one_line_error(
+        &matfusion(&["synth", "--rotation-dps", "inf", "--frames", "3", "--out", out.to_str().unwrap()]),
+        "rotation inf",
+    );
     let bad_scene = dir.path().join("scene.toml");
     std::fs::write(&bad_scene, "[config]\nframes = \"many\"\n").unwrap();
     assert_one_line_error(
@@ -582,6 +586,67 @@ fn segment_and_classify_with_the_built_in_model() {
         &matfusion(&["segment", image_s, "--out", coarse_s, "--crf-subsample", "0"]),
         "--crf-subsample 0",
     );
+}
+
+#[test]
+fn segment_never_replaces_its_inputs_nor_leaves_part_of_a_list() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = dir.path().join("room");
+    let args = ["synth", "--seed", "8204", "--frames", "1", "--width", "64", "--height", "48"];
+    assert!(matfusion(&[&args[..], &["--out", data.to_str().unwrap()]].concat()).status.success());
+    let image = std::fs::read_dir(data.join("rgb")).unwrap().next().unwrap().unwrap().path();
+    let image_s = image.to_str().unwrap();
+    let original = std::fs::read(&image).unwrap();
+    // Its own folder as --out: x.png would replace the image x.png.
+    let rgb_s = data.join("rgb");
+    assert_one_line_error(&matfusion(&["segment", image_s, "--out", rgb_s.to_str().unwrap()]), "replace this input");
+    assert_eq!(std::fs::read(&image).unwrap(), original);
+    // Two images of one stem would write the same outputs.
+    let twin = dir.path().join("twin");
+    std::fs::create_dir_all(&twin).unwrap();
+    let twin_image = twin.join(image.file_name().unwrap());
+    std::fs::copy(&image, &twin_image).unwrap();
+    let out = dir.path().join("seg");
+    let out_s = out.to_str().unwrap();
+    assert_one_line_error(
+        &matfusion(&["segment", image_s, twin_image.to_str().unwrap(), "--out", out_s]),
+        "both write",
+    );
+    assert_one_line_error(&matfusion(&["segment", "/no/such.png", "--out", out_s]), "/no/such.png");
+    assert!(!out.exists(), "nothing is created for a refused list");
+    // A list with an undecodable image after a good one: --out is left as it was (absent here).
+    let broken = dir.path().join("broken.png");
+    std::fs::write(&broken, b"not a png").unwrap();
+    assert_one_line_error(&matfusion(&["segment", image_s, broken.to_str().unwrap(), "--out", out_s]), "broken.png");
+    assert!(!out.exists(), "no partial output: {:?}", std::fs::read_dir(&out).map(|d| d.count()));
+}
+
+#[test]
+fn run_refuses_outputs_it_cannot_own_and_fails_when_no_frame_is_usable() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = dir.path().join("room");
+    let args = ["synth", "--seed", "8205", "--frames", "4", "--width", "64", "--height", "48"];
+    assert!(matfusion(&[&args[..], &["--out", data.to_str().unwrap()]].concat()).status.success());
+    let data_s = data.to_str().unwrap();
+    let run = |out: &Path| matfusion(&["run", data_s, "--out", out.to_str().unwrap(), "--segmenter", "none"]);
+    // An output that is a file, named in the error.
+    let file = dir.path().join("out.txt");
+    std::fs::write(&file, "x").unwrap();
+    assert_one_line_error(&run(&file), "out.txt: the output exists and is not a folder");
+    // Someone's folder under the staging name is neither used nor removed.
+    let out = dir.path().join("run");
+    let theirs = dir.path().join("run.partial");
+    std::fs::create_dir_all(&theirs).unwrap();
+    std::fs::write(theirs.join("important.txt"), "keep").unwrap();
+    assert_one_line_error(&run(&out), "not made by matfusion");
+    assert!(theirs.join("important.txt").is_file() && !out.exists());
+    std::fs::remove_dir_all(&theirs).unwrap();
+    // Every depth image unreadable: an error, not an empty map.
+    for entry in std::fs::read_dir(data.join("depth")).unwrap() {
+        std::fs::write(entry.unwrap().path(), b"garbage").unwrap();
+    }
+    assert_one_line_error(&run(&out), "no frame could be tracked (4 of 4 frames unreadable; frame 0: ");
+    assert!(!out.exists() && !theirs.exists());
 }
 
 /// `report.html` is self-contained (no URL of any kind outside inline data) and, when Chromium is installed (CI

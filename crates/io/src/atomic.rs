@@ -1,4 +1,5 @@
-//! Atomic file writes: write a temporary file beside the target, then rename it over the target.
+//! Atomic file writes: write a temporary file beside the target, then rename it over the target; and whole output
+//! folders written under a staging name and renamed into place.
 
 use std::fs::File;
 use std::io::{BufWriter, Write};
@@ -115,5 +116,101 @@ mod tests {
         assert_eq!(std::fs::read_dir(dir.path()).unwrap().count(), 1);
         write_atomic(&path, |w| w.write_all(b"new")).unwrap();
         assert_eq!(std::fs::read_to_string(&path).unwrap(), "new");
+    }
+}
+
+/// Marks a `<out>.partial` staging folder as made by [`write_folder_atomically`]: a leftover of an interrupted run
+/// is removed, anything else of that name is left alone (it may be the user's).
+const STAGING_MARKER: &str = ".matfusion-partial";
+
+fn staging_path(out: &Path) -> PathBuf {
+    PathBuf::from(format!("{}.partial", out.display()))
+}
+
+/// Whether `out` can take a folder from [`write_folder_atomically`]: absent or an empty folder, with no
+/// `<out>.partial` of someone else's beside it. Commands check this before their work, not only when they write.
+pub fn check_output_folder(out: &Path) -> Result<()> {
+    if out.exists() {
+        if !out.is_dir() {
+            return Err(Error::format(out, "the output exists and is not a folder"));
+        }
+        if std::fs::read_dir(out).map_err(|e| Error::io(out, e))?.next().is_some() {
+            return Err(Error::format(out, "output folder exists and is not empty"));
+        }
+    }
+    let staging = staging_path(out);
+    if staging.exists() && !staging.join(STAGING_MARKER).is_file() {
+        return Err(Error::format(
+            &staging,
+            "exists and was not made by matfusion; the output is staged under this name: move it away",
+        ));
+    }
+    Ok(())
+}
+
+/// Runs `write` on the staging folder `<out>.partial` and renames it to `out` when it succeeds (removing it when it
+/// fails), so that `out` is either complete or absent. `out` must pass [`check_output_folder`].
+pub fn write_folder_atomically<R>(out: &Path, write: impl FnOnce(&Path) -> Result<R>) -> Result<R> {
+    check_output_folder(out)?;
+    let staging = staging_path(out);
+    if staging.exists() {
+        std::fs::remove_dir_all(&staging).map_err(|e| Error::io(&staging, e))?;
+    }
+    let marker = staging.join(STAGING_MARKER);
+    std::fs::create_dir_all(&staging)
+        .and_then(|()| File::create(&marker).map(drop))
+        .map_err(|e| Error::format(out, format!("cannot create the output folder ({}): {e}", staging.display())))?;
+    let finish = |result: R| -> Result<R> {
+        std::fs::remove_file(&marker).map_err(|e| Error::io(&marker, e))?;
+        if out.exists() {
+            std::fs::remove_dir(out).map_err(|e| Error::io(out, e))?;
+        }
+        std::fs::rename(&staging, out).map_err(|e| Error::io(out, e))?;
+        Ok(result)
+    };
+    match write(&staging).and_then(finish) {
+        Ok(result) => Ok(result),
+        Err(e) => {
+            let _ = std::fs::remove_dir_all(&staging);
+            Err(e)
+        }
+    }
+}
+
+#[cfg(test)]
+mod folder_tests {
+    use super::*;
+
+    #[test]
+    fn a_folder_appears_complete_or_not_at_all_and_foreign_staging_folders_are_kept() {
+        let dir = tempfile::tempdir().unwrap();
+        let out = dir.path().join("out");
+        let written = write_folder_atomically(&out, |d| {
+            std::fs::write(d.join("a.txt"), "a").map_err(|e| Error::io(d, e))?;
+            Ok(7)
+        });
+        assert_eq!(written.unwrap(), 7);
+        assert_eq!(std::fs::read_dir(&out).unwrap().count(), 1, "only the written file, not the marker");
+        assert!(!staging_path(&out).exists());
+        // A failing write leaves nothing.
+        let failed = dir.path().join("failed");
+        let err = write_folder_atomically(&failed, |_| -> Result<()> { Err(Error::format("x", "broken")) });
+        assert!(err.is_err() && !failed.exists() && !staging_path(&failed).exists());
+        // A leftover staging folder of ours is replaced; someone else's is refused and left as it was.
+        let again = dir.path().join("again");
+        std::fs::create_dir_all(staging_path(&again)).unwrap();
+        std::fs::write(staging_path(&again).join(STAGING_MARKER), "").unwrap();
+        assert!(write_folder_atomically(&again, |_| Ok(())).is_ok() && again.is_dir());
+        let theirs = dir.path().join("theirs");
+        std::fs::create_dir_all(staging_path(&theirs)).unwrap();
+        std::fs::write(staging_path(&theirs).join("important.txt"), "x").unwrap();
+        let err = write_folder_atomically(&theirs, |_| Ok(())).unwrap_err().to_string();
+        assert!(err.contains("not made by matfusion"), "{err}");
+        assert!(staging_path(&theirs).join("important.txt").is_file() && !theirs.exists());
+        // An output that is a file, or a non-empty folder, is refused before any work.
+        let file = dir.path().join("file.txt");
+        std::fs::write(&file, "x").unwrap();
+        assert!(check_output_folder(&file).unwrap_err().to_string().contains("not a folder"));
+        assert!(check_output_folder(&out).unwrap_err().to_string().contains("not empty"));
     }
 }

@@ -6,7 +6,7 @@ use std::path::Path;
 
 use matfusion_core::{Error, Result};
 
-use crate::atomic::write_atomic;
+use crate::atomic::PendingFile;
 
 /// The element values of an array.
 #[derive(Debug, Clone, PartialEq)]
@@ -118,6 +118,12 @@ fn bytes8(c: &[u8]) -> [u8; 8] {
 
 /// Writes a `.npy` file (version 1.0), atomically.
 pub fn write_npy(path: &Path, array: &NpyArray) -> Result<()> {
+    pending_npy(path, array)?.commit()
+}
+
+/// `array` written as [`write_npy`] writes it, into a file that appears at `path` only when committed: a command
+/// with several outputs prepares them all before the first appears.
+pub fn pending_npy(path: &Path, array: &NpyArray) -> Result<PendingFile> {
     let count: usize = array.shape.iter().product();
     let (descr, bytes): (&str, Vec<u8>) = match &array.data {
         NpyData::F32(v) => ("<f4", v.iter().flat_map(|x| x.to_le_bytes()).collect()),
@@ -146,12 +152,15 @@ pub fn write_npy(path: &Path, array: &NpyArray) -> Result<()> {
         header.push(' ');
     }
     header.push('\n');
-    write_atomic(path, |w| {
-        w.write_all(b"\x93NUMPY\x01\x00")?;
-        w.write_all(&(header.len() as u16).to_le_bytes())?;
-        w.write_all(header.as_bytes())?;
-        w.write_all(&bytes)
-    })
+    let mut file = PendingFile::create(path)?;
+    (|| {
+        file.write_all(b"\x93NUMPY\x01\x00")?;
+        file.write_all(&(header.len() as u16).to_le_bytes())?;
+        file.write_all(header.as_bytes())?;
+        file.write_all(&bytes)
+    })()
+    .map_err(|e| Error::io(path, e))?;
+    Ok(file)
 }
 
 #[cfg(test)]

@@ -71,6 +71,18 @@ impl TumDataset {
         let rgb_stamps: Vec<f64> = rgb.iter().map(|e| e.timestamp).collect();
         let depth_stamps: Vec<f64> = depth.iter().map(|e| e.timestamp).collect();
         let matches = associate(&rgb_stamps, &depth_stamps, config.max_association_diff_s);
+        if matches.is_empty() {
+            return Err(Error::format(
+                root,
+                format!(
+                    "no colour-depth pairs: none of the {} entries of rgb.txt is within {} s of one of the {} of \
+                     depth.txt",
+                    rgb.len(),
+                    config.max_association_diff_s,
+                    depth.len()
+                ),
+            ));
+        }
         let mut pairs = Vec::with_capacity(matches.len());
         for (i, j) in matches {
             for (entry, list) in [(&rgb[i], &rgb_list), (&depth[j], &depth_list)] {

@@ -57,7 +57,7 @@ pub fn write_patches(
     out: &Path,
     progress: impl FnMut(usize),
 ) -> Result<PatchSummary> {
-    crate::sequence::write_folder_atomically(out, |dir| write_patches_into(sequences, config, dir, progress))
+    matfusion_io::atomic::write_folder_atomically(out, |dir| write_patches_into(sequences, config, dir, progress))
 }
 
 fn write_patches_into(

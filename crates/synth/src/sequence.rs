@@ -1,13 +1,13 @@
 //! Rendered sequences: a scene, a camera path and sensor settings, written as a TUM RGB-D folder with labels.
 
 use std::io::Write;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
 use serde::{Deserialize, Serialize};
 
 use matfusion_core::material::NUM_MATERIALS;
 use matfusion_core::{DepthImage, Error, Image, PinholeCamera, Pose, Result, RgbdFrame, StampedPose};
-use matfusion_io::atomic::write_atomic;
+use matfusion_io::atomic::{write_atomic, write_folder_atomically};
 use matfusion_io::camera_file::{CameraFile, Preset as CameraPreset};
 use matfusion_io::images::{write_png_u16, write_png_u8};
 use matfusion_io::labels::write_label_png;
@@ -69,22 +69,25 @@ impl Default for SynthConfig {
 }
 
 impl SynthConfig {
-    /// Checks ranges.
+    /// Checks ranges, naming the first value out of its range.
     pub fn validate(&self) -> Result<()> {
-        let ok = self.frames > 0
-            && self.fps.is_finite()
-            && self.fps > 0.0
-            && (8..=8192).contains(&self.width)
-            && (8..=8192).contains(&self.height)
-            && self.path.speed_mps >= 0.0
-            && self.path.rotation_dps >= 0.0;
-        if ok {
-            Ok(())
+        let finite_non_negative = |v: f64| v.is_finite() && v >= 0.0;
+        let problem = if self.frames == 0 {
+            Some("frames must be at least 1".to_string())
+        } else if !(self.fps.is_finite() && self.fps > 0.0) {
+            Some(format!("fps {} must be a finite number above zero", self.fps))
+        } else if !(8..=8192).contains(&self.width) || !(8..=8192).contains(&self.height) {
+            Some(format!("size {}x{} outside 8–8192 pixels per side", self.width, self.height))
+        } else if !finite_non_negative(self.path.speed_mps) {
+            Some(format!("speed {} m/s must be a finite number, zero or more", self.path.speed_mps))
+        } else if !finite_non_negative(self.path.rotation_dps) {
+            Some(format!("rotation {} °/s must be a finite number, zero or more", self.path.rotation_dps))
         } else {
-            Err(Error::Invalid(format!(
-                "invalid synth config: frames {} fps {} size {}x{}",
-                self.frames, self.fps, self.width, self.height
-            )))
+            None
+        };
+        match problem {
+            Some(problem) => Err(Error::Invalid(format!("invalid synth config: {problem}"))),
+            None => Ok(()),
         }
     }
 
@@ -237,32 +240,6 @@ struct SceneFile<'a> {
 /// `progress` is called after each frame.
 pub fn write_tum_folder(sequence: &Sequence, out: &Path, mut progress: impl FnMut(usize)) -> Result<ClassHistogram> {
     write_folder_atomically(out, |dir| write_into(sequence, dir, &mut progress))
-}
-
-/// Runs `write` on `<out>.partial` and renames it to `out` when it succeeds (removing it when it fails), so that
-/// `out` is either complete or absent. `out` must not exist or be empty.
-pub fn write_folder_atomically<R>(out: &Path, write: impl FnOnce(&Path) -> Result<R>) -> Result<R> {
-    if out.exists() && std::fs::read_dir(out).map_err(|e| Error::io(out, e))?.next().is_some() {
-        return Err(Error::format(out, "output folder exists and is not empty"));
-    }
-    let partial = PathBuf::from(format!("{}.partial", out.display()));
-    if partial.exists() {
-        std::fs::remove_dir_all(&partial).map_err(|e| Error::io(&partial, e))?;
-    }
-    std::fs::create_dir_all(&partial).map_err(|e| Error::io(&partial, e))?;
-    match write(&partial) {
-        Ok(result) => {
-            if out.exists() {
-                std::fs::remove_dir(out).map_err(|e| Error::io(out, e))?;
-            }
-            std::fs::rename(&partial, out).map_err(|e| Error::io(out, e))?;
-            Ok(result)
-        }
-        Err(e) => {
-            let _ = std::fs::remove_dir_all(&partial);
-            Err(e)
-        }
-    }
 }
 
 fn write_into(sequence: &Sequence, dir: &Path, progress: &mut impl FnMut(usize)) -> Result<ClassHistogram> {

@@ -7,7 +7,7 @@ use anyhow::{bail, Context, Result};
 use matfusion_crf::{infer, DenseCrfConfig, DepthPositions, Normalization};
 use matfusion_io::camera_file::{read_camera_file, Preset};
 use matfusion_io::images::{read_colour, read_depth_png};
-use matfusion_io::npy::{read_npy, write_npy, NpyArray, NpyData};
+use matfusion_io::npy::{pending_npy, read_npy, NpyArray, NpyData};
 
 /// Arguments of `crf`.
 #[derive(clap::Args)]
@@ -46,7 +46,7 @@ pub struct Args {
     #[arg(long)]
     depth: Option<PathBuf>,
     /// Raw depth units per metre.
-    #[arg(long, default_value_t = 5000.0)]
+    #[arg(long, default_value_t = 5000.0, value_parser = super::positive_number::<f32>)]
     depth_scale: f32,
     /// Intrinsics for the depth-aware variant (a camera.toml); default TUM freiburg1.
     #[arg(long)]
@@ -143,10 +143,17 @@ pub fn run(args: &Args) -> Result<()> {
     let setup = start.elapsed();
     let (q, labels) = infer(&crf, &unary.to_f32(), args.iters).with_context(|| args.unary.display().to_string())?;
     let total = start.elapsed();
-    if let Some(q_path) = &args.q {
-        write_npy(q_path, &NpyArray { shape: vec![classes, height, width], data: NpyData::F32(q) })?;
+    // Both outputs are written before either appears: one that cannot be written leaves neither.
+    let q_file = match &args.q {
+        Some(q_path) => {
+            Some(pending_npy(q_path, &NpyArray { shape: vec![classes, height, width], data: NpyData::F32(q) })?)
+        }
+        None => None,
+    };
+    pending_npy(&args.out, &NpyArray { shape: vec![height, width], data: NpyData::I32(labels) })?.commit()?;
+    if let Some(file) = q_file {
+        file.commit()?;
     }
-    write_npy(&args.out, &NpyArray { shape: vec![height, width], data: NpyData::I32(labels) })?;
     println!("pixels: {}", width * height);
     println!("labels: {classes}");
     println!("iterations: {}", args.iters);

@@ -4,7 +4,7 @@
 
 use std::path::PathBuf;
 
-use anyhow::{bail, Result};
+use anyhow::{Context, Result};
 use matfusion_synth::{write_tum_folder, Preset, Sequence, SynthConfig, TextureLibrary, TextureSearch};
 
 use super::segment::ModelArgs;
@@ -31,10 +31,8 @@ pub struct Args {
 pub fn run(args: &Args) -> Result<()> {
     let out =
         args.out.clone().unwrap_or_else(|| std::env::temp_dir().join(format!("matfusion-demo-{}", std::process::id())));
-    if out.exists() && std::fs::read_dir(&out)?.next().is_some() {
-        bail!("{}: output folder exists and is not empty", out.display());
-    }
-    std::fs::create_dir_all(&out)?;
+    matfusion_io::atomic::check_output_folder(&out)?;
+    std::fs::create_dir_all(&out).with_context(|| format!("{}: cannot create the output folder", out.display()))?;
     let dataset = out.join(format!("office_seed{DEMO_SEED}"));
     let library = TextureLibrary::load(&TextureSearch::default());
     let config = SynthConfig { preset: Preset::Office, seed: DEMO_SEED, frames: args.frames, ..SynthConfig::default() };

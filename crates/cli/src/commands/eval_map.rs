@@ -22,7 +22,7 @@ pub struct Args {
     /// The dataset the map was built from, with label images.
     pub(crate) dataset: PathBuf,
     /// A pixel counts as complete when the map's depth is within this of the truth, metres.
-    #[arg(long, default_value_t = 0.05)]
+    #[arg(long, default_value_t = 0.05, value_parser = super::positive_number::<f32>)]
     pub(crate) tolerance: f32,
 }
 

@@ -17,7 +17,7 @@ pub struct Args {
     #[arg(long, default_value_t = 1)]
     delta: usize,
     /// Largest timestamp difference that associates two poses, seconds.
-    #[arg(long, default_value_t = 0.02)]
+    #[arg(long, default_value_t = 0.02, value_parser = super::non_negative_number)]
     max_diff: f64,
     /// Align with scale (Sim(3)), for monocular estimates.
     #[arg(long)]

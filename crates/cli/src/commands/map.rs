@@ -10,11 +10,11 @@ use anyhow::{Context, Result};
 use matfusion_core::frame::UndistortMap;
 use matfusion_core::{ClassProbabilities, StampedPose, Trajectory, NUM_MATERIALS};
 use matfusion_eval::simulated::{simulated_probabilities, SimulatedSegmenterConfig};
+use matfusion_io::atomic::{check_output_folder, write_folder_atomically};
 use matfusion_io::{read_tum_trajectory, write_tum_trajectory};
 use matfusion_map::{
     regularise, write_keyframes, write_map_folder, DepthView, KeyframeRecord, MapConfig, MapCrfConfig, SemanticMap,
 };
-use matfusion_synth::sequence::write_folder_atomically;
 
 use matfusion_pipeline::Segmenter;
 
@@ -67,6 +67,7 @@ pub fn run(args: &Args) -> Result<()> {
     }
     config.validate()?;
     anyhow::ensure!(args.keyframe_every > 0, "--keyframe-every must be at least 1");
+    check_output_folder(&args.out)?;
     let dataset = args.input.open()?;
     let poses: Trajectory = match &args.trajectory {
         Some(path) => read_tum_trajectory(path)?,

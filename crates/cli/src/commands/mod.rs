@@ -97,3 +97,27 @@ pub enum LabelSource {
     /// A trained network (`--model`, default: the built-in model).
     Network,
 }
+
+/// A command-line value that must be a finite number above zero (sizes, scales, tolerances).
+pub fn positive_number<T>(text: &str) -> Result<T, String>
+where
+    T: std::str::FromStr + PartialOrd + Default + Copy + Into<f64>,
+{
+    let value: T = text.parse().map_err(|_| format!("`{text}` is not a number"))?;
+    let v: f64 = value.into();
+    if v.is_finite() && v > 0.0 {
+        Ok(value)
+    } else {
+        Err(format!("{text}: must be a finite number above zero"))
+    }
+}
+
+/// A command-line value that must be a finite number, zero or more.
+pub fn non_negative_number(text: &str) -> Result<f64, String> {
+    let value: f64 = text.parse().map_err(|_| format!("`{text}` is not a number"))?;
+    if value.is_finite() && value >= 0.0 {
+        Ok(value)
+    } else {
+        Err(format!("{text}: must be a finite number, zero or more"))
+    }
+}

@@ -6,10 +6,10 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 
 use anyhow::Result;
+use matfusion_io::atomic::{check_output_folder, write_folder_atomically};
 use matfusion_pipeline::{
     run as run_pipeline, write_run, write_run_report, PipelineConfig, Schedule, Segmenter, SimulatedSegmenter,
 };
-use matfusion_synth::sequence::write_folder_atomically;
 
 use super::segment::ModelArgs;
 use super::{progress_bar, LabelSource};
@@ -69,9 +69,8 @@ pub fn run(args: &Args) -> Result<()> {
             "--rerun: this matfusion was built without Rerun support (cargo build --release --features rerun)"
         );
     }
-    if args.out.exists() && std::fs::read_dir(&args.out)?.next().is_some() {
-        anyhow::bail!("{}: output folder exists and is not empty", args.out.display());
-    }
+    // Before the run, not only when its outputs are written.
+    check_output_folder(&args.out)?;
     let stop = Arc::new(AtomicBool::new(false));
     let handler_stop = stop.clone();
     // A second Ctrl-C while the outputs are written kills the process as usual.
@@ -88,6 +87,25 @@ pub fn run(args: &Args) -> Result<()> {
         bar.set_message(format!("real-time factor {:.2}", p.realtime_factor));
     })?;
     bar.finish_and_clear();
+    let s = &result.summary;
+    if s.frames_tracked == 0 && !s.interrupted {
+        let first = s.unreadable_frames.first().map(|(frame, reason)| format!("; frame {frame}: {reason}"));
+        anyhow::bail!(
+            "{}: no frame could be tracked ({} of {} frames unreadable{})",
+            args.input.dataset.display(),
+            s.unreadable_frames.len(),
+            s.frames,
+            first.unwrap_or_default()
+        );
+    }
+    // Skipped frames are part of the summary; said on stderr as well, where a user looks for what went wrong.
+    const LISTED: usize = 5;
+    for (frame, reason) in s.unreadable_frames.iter().take(LISTED) {
+        eprintln!("warning: frame {frame} skipped: {reason}");
+    }
+    if s.unreadable_frames.len() > LISTED {
+        eprintln!("warning: {} more frames skipped (summary.json lists them)", s.unreadable_frames.len() - LISTED);
+    }
     let written = write_folder_atomically(&args.out, |dir| {
         let written = write_run(dir, &result, &config)?;
         write_run_report(&dir.join("report.html"), &result, written.material_areas_m2, dataset.as_ref())?;
@@ -98,7 +116,6 @@ pub fn run(args: &Args) -> Result<()> {
         matfusion_pipeline::write_rerun(path, &result, dataset.as_ref())?;
         println!("rerun: {}", path.display());
     }
-    let s = &result.summary;
     println!("frames: {}", s.frames);
     println!("frames_tracked: {}", s.frames_tracked);
     println!("keyframes: {}", s.keyframes);

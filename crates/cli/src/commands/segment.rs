@@ -95,18 +95,98 @@ pub struct SegmentArgs {
     model: ModelArgs,
 }
 
-/// Runs `segment`.
+/// Runs `segment`. Every output name is checked first (two inputs of one stem, or an output that would replace
+/// an input, are refused before anything is written), and the outputs of all images are written into a staging
+/// folder inside `--out` and moved into place only once every image succeeded: a bad image in the list leaves
+/// `--out` as it was.
 pub fn segment(args: &SegmentArgs) -> Result<()> {
+    let stems = output_stems(&args.images, &args.out, args.probs)?;
     let (model, size) = args.model.load()?;
-    std::fs::create_dir_all(&args.out).with_context(|| format!("{}", args.out.display()))?;
-    for path in &args.images {
-        let rgb = matfusion_io::images::read_colour(path)?;
-        let probs = args.model.predict(&model, size, &rgb, path)?;
-        let (labels, confidence) = probs.argmax();
+    let created = !args.out.exists();
+    std::fs::create_dir_all(&args.out)
+        .with_context(|| format!("{}: cannot create the output folder", args.out.display()))?;
+    let staging = args.out.join(format!(".matfusion-segment-{}.partial", std::process::id()));
+    std::fs::create_dir(&staging)
+        .with_context(|| format!("{}: cannot write into the output folder", args.out.display()))?;
+    let written = segment_into(args, &model, size, &stems, &staging).and_then(|lines| {
+        for entry in std::fs::read_dir(&staging)? {
+            let name = entry?.file_name();
+            let to = args.out.join(&name);
+            std::fs::rename(staging.join(&name), &to).with_context(|| format!("{}", to.display()))?;
+        }
+        Ok(lines)
+    });
+    let _ = std::fs::remove_dir_all(&staging);
+    match written {
+        Ok(lines) => {
+            lines.iter().for_each(|line| println!("{line}"));
+            Ok(())
+        }
+        Err(e) => {
+            if created {
+                let _ = std::fs::remove_dir(&args.out);
+            }
+            Err(e)
+        }
+    }
+}
+
+/// The outputs' stem of each image (its file stem), refusing a missing image, two images of one stem (their outputs
+/// would replace each other) and an output in `out` that is one of the images.
+fn output_stems(images: &[PathBuf], out: &Path, probs: bool) -> Result<Vec<String>> {
+    let mut stems: Vec<String> = Vec::with_capacity(images.len());
+    for path in images {
+        if !path.is_file() {
+            bail!("{}: no such image file", path.display());
+        }
         let stem = path.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_else(|| "image".into());
-        matfusion_io::labels::write_label_png(&args.out.join(format!("{stem}.png")), &labels)?;
+        if let Some(j) = stems.iter().position(|s| *s == stem) {
+            bail!(
+                "{} and {} would both write {stem}.png into {}: segment them into different folders",
+                images[j].display(),
+                path.display(),
+                out.display()
+            );
+        }
+        stems.push(stem);
+    }
+    if let Ok(out) = out.canonicalize() {
+        let inputs: Vec<PathBuf> = images.iter().filter_map(|p| p.canonicalize().ok()).collect();
+        for stem in &stems {
+            let mut names = vec![format!("{stem}.png"), format!("{stem}.overlay.png")];
+            if probs {
+                names.push(format!("{stem}.probs.npy"));
+            }
+            for name in names {
+                let output = out.join(&name);
+                if inputs.contains(&output) {
+                    bail!(
+                        "{}: an output of segment would replace this input image; choose another --out",
+                        output.display()
+                    );
+                }
+            }
+        }
+    }
+    Ok(stems)
+}
+
+/// Segments every image into `dir` (outputs named by `stems`); returns the line to print for each.
+fn segment_into(
+    args: &SegmentArgs,
+    model: &SegmentationModel,
+    size: Option<[u32; 2]>,
+    stems: &[String],
+    dir: &Path,
+) -> Result<Vec<String>> {
+    let mut lines = Vec::with_capacity(stems.len());
+    for (path, stem) in args.images.iter().zip(stems) {
+        let rgb = matfusion_io::images::read_colour(path)?;
+        let probs = args.model.predict(model, size, &rgb, path)?;
+        let (labels, confidence) = probs.argmax();
+        matfusion_io::labels::write_label_png(&dir.join(format!("{stem}.png")), &labels)?;
         let overlay = matfusion_core::material::label_overlay(&rgb, &labels, 0.55);
-        matfusion_io::images::write_png_u8(&args.out.join(format!("{stem}.overlay.png")), &overlay)?;
+        matfusion_io::images::write_png_u8(&dir.join(format!("{stem}.overlay.png")), &overlay)?;
         if args.probs {
             let (w, h, l) = (probs.width() as usize, probs.height() as usize, probs.classes());
             let data = (0..w * h)
@@ -114,18 +194,18 @@ pub fn segment(args: &SegmentArgs) -> Result<()> {
                 .map(|(i, c)| probs.at((i % w) as u32, (i / w) as u32, c))
                 .collect();
             write_npy(
-                &args.out.join(format!("{stem}.probs.npy")),
+                &dir.join(format!("{stem}.probs.npy")),
                 &NpyArray { shape: vec![h, w, l], data: NpyData::F32(data) },
             )?;
         }
         let mean_conf = confidence.data().iter().sum::<f32>() / confidence.data().len().max(1) as f32;
-        println!(
+        lines.push(format!(
             "{}: {} mean_confidence {mean_conf:.3}",
             path.display(),
             args.out.join(format!("{stem}.png")).display()
-        );
+        ));
     }
-    Ok(())
+    Ok(lines)
 }
 
 /// Arguments of `classify`.
