@@ -576,6 +576,9 @@ impl Lattice {
         workspace: &mut Workspace<T>,
     ) {
         assert_eq!(out.len(), self.n * channels, "output must hold n × channels values"); // caller invariant
+        if channels == 0 {
+            return; // nothing to filter (and no zero-sized blocks to split the points into)
+        }
         self.splat_blur(input, channels, reverse, scaling.input, workspace);
         let filtered = workspace.filtered(channels);
         // Blocks of points per task: one rayon item per point cost more than a one-channel slice itself.

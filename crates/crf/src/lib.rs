@@ -205,12 +205,17 @@ pub fn interleaved_to_planar<T: Copy + Default + Send + Sync>(interleaved: &[T],
 }
 
 /// Every plane of planar values (L × n) split into the same blocks of `pixels` (the last may be shorter): block b's
-/// pieces of all planes, so that each thread can take one block of every plane.
+/// pieces of all planes, so that each thread can take one block of every plane. Values past the last whole plane
+/// (a length that is not a multiple of `classes`) are left out.
 pub fn plane_pieces<T>(values: &mut [T], classes: usize, pixels: usize) -> Vec<Vec<&mut [T]>> {
-    let n = values.len() / classes.max(1);
+    let classes = classes.max(1);
+    let n = values.len() / classes;
+    if n == 0 {
+        return Vec::new();
+    }
     let pixels = pixels.max(1);
     let mut blocks: Vec<Vec<&mut [T]>> = (0..n.div_ceil(pixels)).map(|_| Vec::with_capacity(classes)).collect();
-    for plane in values.chunks_mut(n.max(1)) {
+    for plane in values[..n * classes].chunks_mut(n) {
         for (b, piece) in plane.chunks_mut(pixels).enumerate() {
             blocks[b].push(piece);
         }

@@ -52,6 +52,10 @@ impl ClassMatrix {
         if values.iter().any(|v| !v.is_finite()) {
             return Err(CrfError::Invalid("class matrix has a non-finite value".into()));
         }
+        // The f32 inference casts the matrix: a value past f32's range would become infinite there.
+        if let Some(v) = values.iter().find(|v| v.abs() > f32::MAX as f64) {
+            return Err(CrfError::Invalid(format!("class matrix value {v} is beyond f32's range")));
+        }
         let at = |i: usize, j: usize| values[i * classes + j];
         let diag = at(0, 0);
         let off = if classes > 1 { at(0, 1) } else { 0.0 };
@@ -484,9 +488,25 @@ impl DenseCrf {
         T::softmax(z_i);
     }
 
-    /// Backpropagates `grad_q` (∂L/∂Q^T, n × L) through all iterations of `trace`.
-    pub fn backward<T: Real>(&self, trace: &MeanFieldTrace<T>, grad_q: &[T]) -> CrfGradients<T> {
+    /// Backpropagates `grad_q` (∂L/∂Q^T, n × L) through all iterations of `trace` (from [`DenseCrf::forward`] of
+    /// this CRF). A trace or gradient of other sizes is an error.
+    pub fn backward<T: Real>(&self, trace: &MeanFieldTrace<T>, grad_q: &[T]) -> Result<CrfGradients<T>, CrfError> {
         let l = self.classes;
+        let expected = if self.pixels > 0 { self.pixels * l } else { grad_q.len() };
+        if grad_q.len() != expected || !grad_q.len().is_multiple_of(l) {
+            return Err(CrfError::Invalid(format!(
+                "gradient has {} values; expected {} pixels × {l} labels",
+                grad_q.len(),
+                self.pixels
+            )));
+        }
+        if trace.q.is_empty() || trace.q.iter().any(|q| q.len() != grad_q.len()) {
+            return Err(CrfError::Invalid(format!(
+                "trace of {} marginals does not match a gradient of {} values",
+                trace.q.len(),
+                grad_q.len()
+            )));
+        }
         let n = grad_q.len() / l;
         let mut grad_unary = vec![T::ZERO; grad_q.len()];
         let mut grad_weights = vec![vec![0.0f64; l * l]; self.terms.len()];
@@ -559,7 +579,7 @@ impl DenseCrf {
         for (gu, &d) in grad_unary.iter_mut().zip(&dz) {
             *gu = *gu - d;
         }
-        CrfGradients { unary: grad_unary, weights: grad_weights, compatibility: grad_compat }
+        Ok(CrfGradients { unary: grad_unary, weights: grad_weights, compatibility: grad_compat })
     }
 }
 

@@ -165,3 +165,11 @@ fn excluding_self_removes_the_diagonal() {
         assert!((a[i] - b[i] - weights[i] as f64 * x[i]).abs() < 1e-6);
     }
 }
+
+#[test]
+fn filtering_zero_channels_gives_nothing() {
+    let features = bilateral(6, 5, 3.0, 20.0);
+    let lattice = Lattice::new(&features, 5).unwrap();
+    assert!(lattice.filter::<f64>(&[], 0, false).is_empty());
+    assert!(lattice.filter::<f32>(&[], 0, true).is_empty());
+}

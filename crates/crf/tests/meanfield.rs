@@ -1,6 +1,8 @@
 //! Mean-field inference and its backward pass.
 
-use matfusion_crf::{infer, ClassMatrix, DenseCrf, DenseCrfConfig, Kernel, Lattice, Normalization, PairwiseTerm};
+use matfusion_crf::{
+    infer, ClassMatrix, DenseCrf, DenseCrfConfig, Kernel, Lattice, MeanFieldTrace, Normalization, PairwiseTerm,
+};
 
 fn noise(seed: u64, n: usize) -> Vec<f64> {
     matfusion_crf::testing::uniform(seed, n)
@@ -95,7 +97,9 @@ fn gradients_match_finite_differences() {
     let target: Vec<f64> = noise(13, n * l).iter().map(|v| v - 0.5).collect();
     let iterations = 5;
     let trace = crf.forward(&unary, iterations).unwrap();
-    let grads = crf.backward(&trace, &target);
+    let grads = crf.backward(&trace, &target).unwrap();
+    assert!(crf.backward(&trace, &target[1..]).is_err(), "a gradient of the wrong size is refused");
+    assert!(crf.backward(&MeanFieldTrace { q: Vec::new() }, &target).is_err(), "an empty trace is refused");
     let h = 1e-6;
     // Unaries.
     for &k in &[0usize, 7, 31, 100, n * l - 1] {
@@ -162,6 +166,7 @@ fn bad_input_is_refused_with_a_reason() {
     let err = infer(&crf, &unary, 5).unwrap_err().to_string();
     assert!(err.contains("pixel 5 label 1"), "{err}");
     assert!(ClassMatrix::new(0, Vec::new()).is_err());
+    assert!(ClassMatrix::new(1, vec![1e39]).unwrap_err().to_string().contains("f32"));
 }
 
 #[test]
@@ -352,6 +357,18 @@ fn a_pixel_alone_in_feature_space_gets_no_messages_without_self_messages() {
         let others = (0..w * h).filter(|&i| i != lone).flat_map(|i| m[i * l..(i + 1) * l].to_vec());
         assert!(others.into_iter().all(|v| v.is_finite() && v > 0.0 && v < 2.0), "{normalization:?}");
     }
+}
+
+#[test]
+fn layout_helpers_take_lengths_that_are_not_whole_planes() {
+    // Fewer values than classes, and a remainder: nothing to do, or the remainder left as it was; no panic.
+    let mut short = [1.0f32, 2.0];
+    matfusion_crf::softmax_planar(&mut short, 3);
+    assert_eq!(short, [1.0, 2.0]);
+    let mut ragged = [0.0f32, 0.0, 5.0];
+    matfusion_crf::softmax_planar(&mut ragged, 2);
+    assert_eq!(ragged, [0.5, 0.5, 5.0]);
+    assert_eq!(matfusion_crf::interleaved_to_planar(&[1.0f32, 2.0], 3), vec![0.0, 0.0]);
 }
 
 #[test]

@@ -136,7 +136,7 @@ pub(crate) fn assemble_frame(
         return Err(Error::format(
             depth_path,
             format!(
-                "frame {index}: depth is {}x{} but its colour image {} is {}x{}",
+                "depth is {}x{} but its colour image {} is {}x{}",
                 raw.width(),
                 raw.height(),
                 colour_path.display(),
@@ -149,7 +149,7 @@ pub(crate) fn assemble_frame(
         return Err(Error::format(
             colour_path,
             format!(
-                "frame {index}: image is {}x{} but the camera is {}x{}",
+                "image is {}x{} but the camera is {}x{}",
                 colour.width(),
                 colour.height(),
                 camera.width,

@@ -333,7 +333,8 @@ pub fn backward_host<T: Real>(forward: &HostForward<T>, grad_q: &[T]) -> HostGra
     let mut compatibility = vec![0.0f64; l * l];
     for (b, (crf, trace)) in forward.crfs.iter().zip(&forward.traces).enumerate() {
         let g = planar_to_interleaved(&grad_q[b * l * n..(b + 1) * l * n], l);
-        let grads = crf.backward(trace, &g);
+        // The trace and shape are this forward pass's own: their sizes agree by construction.
+        let grads = crf.backward(trace, &g).expect("a forward pass's trace matches its gradient");
         // U = −logits.
         logits.extend(interleaved_to_planar(&grads.unary, l).into_iter().map(|v| -v));
         for (k, gw) in grads.weights.iter().enumerate() {
