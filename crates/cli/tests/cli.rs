@@ -572,7 +572,10 @@ fn segment_and_classify_with_the_built_in_model() {
     assert!((0.0..=1.0).contains(&p.parse::<f32>().unwrap()), "{line}");
 
     assert_one_line_error(&matfusion(&["classify", "/no/such.png"]), "/no/such.png");
-    assert_one_line_error(&matfusion(&["classify", image_s, "--model", "/no/model.safetensors"]), "/no/model.toml");
+    assert_one_line_error(
+        &matfusion(&["classify", image_s, "--model", "/no/model.safetensors"]),
+        "/no/model.safetensors: no such weights file",
+    );
     assert_one_line_error(&matfusion(&["classify", image_s, "--size", "123"]), "--size 123");
 
     // The CRF-RNN on a coarser grid: labels of the image's size; a factor outside 1–8 is refused.

@@ -114,9 +114,15 @@ impl DenseCrfConfig {
 
     /// Checks that every kernel standard deviation is positive and every weight finite.
     pub fn validate(&self) -> Result<(), CrfError> {
-        let sigmas = [self.sxy_gauss, self.sxy_bilateral, self.srgb, self.xyz_gauss, self.xyz_bilateral];
-        if sigmas.iter().any(|&s| !(s.is_finite() && s > 0.0)) {
-            return Err(CrfError::Invalid("kernel standard deviations must be positive".into()));
+        let sigmas = [
+            ("sxy_gauss", self.sxy_gauss),
+            ("sxy_bilateral", self.sxy_bilateral),
+            ("srgb", self.srgb),
+            ("xyz_gauss", self.xyz_gauss),
+            ("xyz_bilateral", self.xyz_bilateral),
+        ];
+        if let Some((name, s)) = sigmas.iter().find(|(_, s)| !(s.is_finite() && *s > 0.0)) {
+            return Err(CrfError::Invalid(format!("kernel standard deviation {name} = {s} must be positive")));
         }
         if !(self.compat_gauss.is_finite() && self.compat_bilateral.is_finite()) {
             return Err(CrfError::Invalid("kernel weights must be finite".into()));

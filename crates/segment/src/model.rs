@@ -202,14 +202,15 @@ impl SegmentationModel {
             return Self::load_default(device);
         }
         let weights = Path::new(spec);
+        // The weights first: a mistyped model path is reported as itself, not as its card beside it.
+        if !weights.is_file() {
+            return Err(SegmentError::Weights(format!("{}: no such weights file", weights.display())));
+        }
         let card_file = card_path(weights);
         let text = std::fs::read_to_string(&card_file)
             .map_err(|e| SegmentError::Weights(format!("{}: cannot read the model card: {e}", card_file.display())))?;
         let card: ModelCard =
             toml::from_str(&text).map_err(|e| SegmentError::Weights(format!("{}: {e}", card_file.display())))?;
-        if !weights.is_file() {
-            return Err(SegmentError::Weights(format!("{}: no such weights file", weights.display())));
-        }
         Self::from_parts(card, SafetensorsStore::from_file(weights), &weights.display().to_string(), device)
     }
 
