@@ -172,7 +172,10 @@ impl Lattice {
                 features.len()
             )));
         }
-        if let Some(i) = features.iter().position(|f| !f.is_finite()) {
+        // Vectorised (no early exit within a block), the position only when something is wrong: a search for the
+        // first non-finite value was 2 % of building pydensecrf's two kernels.
+        let finite = features.par_chunks(1 << 14).all(|block| block.iter().fold(true, |ok, f| ok & f.is_finite()));
+        if let Some(i) = (!finite).then(|| features.iter().position(|f| !f.is_finite())).flatten() {
             return Err(CrfError::Invalid(format!("feature {} of point {} is not finite", i % d, i / d)));
         }
         match d.div_ceil(4) {
