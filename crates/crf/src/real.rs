@@ -28,8 +28,6 @@ pub trait Real:
     fn to_f64(self) -> f64;
     /// Conversion from f32.
     fn from_f32(v: f32) -> Self;
-    /// e^self.
-    fn exp(self) -> Self;
     /// e^self for self ≤ 0 (softmax after subtracting the maximum), fast: f32 uses a branch-free polynomial that
     /// the compiler vectorises (relative error below 3e-7, about 2 ulp; `f32::exp` is a libm call per value and was a fifth of
     /// the inference time); f64 uses `exp` itself, so gradient checks are exact.
@@ -42,8 +40,6 @@ pub trait Real:
     fn as_f32(values: &[Self]) -> Option<&[f32]>;
     /// [`Real::as_f32`], mutable.
     fn as_f32_mut(values: &mut [Self]) -> Option<&mut [f32]>;
-    /// Square root.
-    fn sqrt(self) -> Self;
     /// Whether finite.
     fn is_finite(self) -> bool;
 }
@@ -65,10 +61,6 @@ macro_rules! impl_real {
             fn from_f32(v: f32) -> Self {
                 v as $t
             }
-            #[inline]
-            fn exp(self) -> Self {
-                <$t>::exp(self)
-            }
             #[inline(always)]
             fn exp_nonpositive(self) -> Self {
                 $exp_nonpositive(self)
@@ -88,10 +80,6 @@ macro_rules! impl_real {
             #[inline(always)]
             fn as_f32_mut(values: &mut [Self]) -> Option<&mut [f32]> {
                 $as_f32_mut(values)
-            }
-            #[inline]
-            fn sqrt(self) -> Self {
-                <$t>::sqrt(self)
             }
             #[inline]
             fn is_finite(self) -> bool {
