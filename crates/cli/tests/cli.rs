@@ -591,12 +591,19 @@ fn segment_and_classify_with_the_built_in_model() {
     );
 }
 
+/// A synthetic room of `frames` 64×48 frames in `dir/room`.
+fn tiny_room(dir: &Path, seed: &str, frames: &str) -> PathBuf {
+    let data = dir.join("room");
+    let args = ["synth", "--seed", seed, "--frames", frames, "--width", "64", "--height", "48", "--out"];
+    let result = matfusion(&[&args[..], &[data.to_str().unwrap()]].concat());
+    assert!(result.status.success(), "{}", String::from_utf8_lossy(&result.stderr));
+    data
+}
+
 #[test]
 fn segment_never_replaces_its_inputs_nor_leaves_part_of_a_list() {
     let dir = tempfile::tempdir().unwrap();
-    let data = dir.path().join("room");
-    let args = ["synth", "--seed", "8204", "--frames", "1", "--width", "64", "--height", "48"];
-    assert!(matfusion(&[&args[..], &["--out", data.to_str().unwrap()]].concat()).status.success());
+    let data = tiny_room(dir.path(), "8204", "1");
     let image = std::fs::read_dir(data.join("rgb")).unwrap().next().unwrap().unwrap().path();
     let image_s = image.to_str().unwrap();
     let original = std::fs::read(&image).unwrap();
@@ -627,9 +634,7 @@ fn segment_never_replaces_its_inputs_nor_leaves_part_of_a_list() {
 #[test]
 fn run_refuses_outputs_it_cannot_own_and_fails_when_no_frame_is_usable() {
     let dir = tempfile::tempdir().unwrap();
-    let data = dir.path().join("room");
-    let args = ["synth", "--seed", "8205", "--frames", "4", "--width", "64", "--height", "48"];
-    assert!(matfusion(&[&args[..], &["--out", data.to_str().unwrap()]].concat()).status.success());
+    let data = tiny_room(dir.path(), "8205", "4");
     let data_s = data.to_str().unwrap();
     let run = |out: &Path| matfusion(&["run", data_s, "--out", out.to_str().unwrap(), "--segmenter", "none"]);
     // An output that is a file, named in the error.
