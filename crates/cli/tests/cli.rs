@@ -622,6 +622,11 @@ fn segment_never_replaces_its_inputs_nor_leaves_part_of_a_list() {
         &matfusion(&["segment", image_s, twin_image.to_str().unwrap(), "--out", out_s]),
         "both write",
     );
+    // x.png's overlay and x.overlay.png's labels would have one name.
+    let overlay_named = twin.join(format!("{}.overlay.png", image.file_stem().unwrap().to_str().unwrap()));
+    std::fs::copy(&image, &overlay_named).unwrap();
+    let pair = [image_s, overlay_named.to_str().unwrap()];
+    assert_one_line_error(&matfusion(&["segment", pair[0], pair[1], "--out", out_s]), "both write");
     assert_one_line_error(&matfusion(&["segment", "/no/such.png", "--out", out_s]), "/no/such.png");
     assert!(!out.exists(), "nothing is created for a refused list");
     // A list with an undecodable image after a good one: --out is left as it was (absent here).

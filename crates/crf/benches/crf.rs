@@ -21,7 +21,12 @@ fn image(w: usize, h: usize) -> Vec<u8> {
         .join("../../../shared/data/tum_fr1_rpy_head/rgb/1305031237.493702.png");
     let img = match image_rgb(&path) {
         Some(i) => i,
-        None => return noise(1, w * h * 3).iter().map(|v| (v * 255.0) as u8).collect(),
+        None => {
+            // Said, as the networks bench says it: noise gives every pixel a lattice cell of its own, and the
+            // figures then describe a far larger lattice than a camera image's (5× the time at 640×480).
+            println!("image: uniform noise ({} unreadable)", path.display());
+            return noise(1, w * h * 3).iter().map(|v| (v * 255.0) as u8).collect();
+        }
     };
     let (iw, ih, data) = img;
     let mut out = Vec::with_capacity(w * h * 3);

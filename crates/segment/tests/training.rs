@@ -93,11 +93,14 @@ fn bad_model_files_are_refused_with_their_name() {
     let device = Device::flex();
     let dir = tempfile::tempdir().unwrap();
     let weights = dir.path().join("m.safetensors");
+    // A missing model file is named as itself; a present one without its card names the card.
+    let err = SegmentationModel::load(&weights.display().to_string(), &device).unwrap_err().to_string();
+    assert!(err.contains("m.safetensors: no such weights file"), "{err}");
+    std::fs::write(&weights, b"not safetensors").unwrap();
     let err = SegmentationModel::load(&weights.display().to_string(), &device).unwrap_err().to_string();
     assert!(err.contains("m.toml"), "{err}");
     let card = ModelCard::untrained(Architecture::Lite, None, [64, 48]);
     std::fs::write(dir.path().join("m.toml"), toml::to_string(&card).unwrap()).unwrap();
-    std::fs::write(&weights, b"not safetensors").unwrap();
     let err = SegmentationModel::load(&weights.display().to_string(), &device).unwrap_err().to_string();
     assert!(err.contains("m.safetensors"), "{err}");
     // A card whose input size would make a zero-sized or gigantic network input.

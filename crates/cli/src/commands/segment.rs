@@ -131,41 +131,41 @@ pub fn segment(args: &SegmentArgs) -> Result<()> {
     }
 }
 
-/// The outputs' stem of each image (its file stem), refusing a missing image, two images of one stem (their outputs
-/// would replace each other) and an output in `out` that is one of the images.
+/// The outputs' stem of each image (its file stem), refusing a missing image, two images whose outputs would have
+/// one name (the same stem, or `x.png` beside `x.overlay.png`, whose labels are `x.overlay.png`), and an output in
+/// `out` that is one of the images.
 fn output_stems(images: &[PathBuf], out: &Path, probs: bool) -> Result<Vec<String>> {
+    let names = |stem: &str| {
+        let mut names = vec![format!("{stem}.png"), format!("{stem}.overlay.png")];
+        if probs {
+            names.push(format!("{stem}.probs.npy"));
+        }
+        names
+    };
     let mut stems: Vec<String> = Vec::with_capacity(images.len());
-    for path in images {
+    let mut written: Vec<(String, usize)> = Vec::new();
+    for (k, path) in images.iter().enumerate() {
         if !path.is_file() {
             bail!("{}: no such image file", path.display());
         }
         let stem = path.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_else(|| "image".into());
-        if let Some(j) = stems.iter().position(|s| *s == stem) {
-            bail!(
-                "{} and {} would both write {stem}.png into {}: segment them into different folders",
-                images[j].display(),
-                path.display(),
-                out.display()
-            );
+        for name in names(&stem) {
+            if let Some((_, j)) = written.iter().find(|(n, _)| *n == name) {
+                bail!(
+                    "{} and {} would both write {name} into {}: segment them into different folders",
+                    images[*j].display(),
+                    path.display(),
+                    out.display()
+                );
+            }
+            written.push((name, k));
         }
         stems.push(stem);
     }
     if let Ok(out) = out.canonicalize() {
         let inputs: Vec<PathBuf> = images.iter().filter_map(|p| p.canonicalize().ok()).collect();
-        for stem in &stems {
-            let mut names = vec![format!("{stem}.png"), format!("{stem}.overlay.png")];
-            if probs {
-                names.push(format!("{stem}.probs.npy"));
-            }
-            for name in names {
-                let output = out.join(&name);
-                if inputs.contains(&output) {
-                    bail!(
-                        "{}: an output of segment would replace this input image; choose another --out",
-                        output.display()
-                    );
-                }
-            }
+        if let Some(output) = written.iter().map(|(name, _)| out.join(name)).find(|o| inputs.contains(o)) {
+            bail!("{}: an output of segment would replace this input image; choose another --out", output.display());
         }
     }
     Ok(stems)
