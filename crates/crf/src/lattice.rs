@@ -172,10 +172,7 @@ impl Lattice {
                 features.len()
             )));
         }
-        // Vectorised (no early exit within a block), the position only when something is wrong: a search for the
-        // first non-finite value was 2 % of building pydensecrf's two kernels.
-        let finite = features.par_chunks(1 << 14).all(|block| block.iter().fold(true, |ok, f| ok & f.is_finite()));
-        if let Some(i) = (!finite).then(|| features.iter().position(|f| !f.is_finite())).flatten() {
+        if let Some(i) = crate::real::first_non_finite(features) {
             return Err(CrfError::Invalid(format!("feature {} of point {} is not finite", i % d, i / d)));
         }
         match d.div_ceil(4) {

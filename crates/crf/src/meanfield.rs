@@ -260,9 +260,7 @@ impl DenseCrf {
                 self.pixels
             )));
         }
-        // In parallel, vectorised (no early exit within a block); the position only when something is wrong.
-        let finite = unary.par_chunks(1 << 14).all(|block| block.iter().fold(true, |ok, v| ok & v.is_finite()));
-        if let Some(i) = (!finite).then(|| unary.iter().position(|v| !v.is_finite())).flatten() {
+        if let Some(i) = crate::real::first_non_finite(unary) {
             let n = unary.len() / l;
             let (pixel, label) = if planar { (i % n, i / n) } else { (i / l, i % l) };
             return Err(CrfError::Invalid(format!("unary of pixel {pixel} label {label} is not finite")));

@@ -92,6 +92,14 @@ macro_rules! impl_real {
 impl_real!(f32, exp_f32_nonpositive, crate::simd::softmax, crate::simd::sum, Some, Some);
 impl_real!(f64, f64::exp, softmax_scalar, sum_scalar, |_| None, |_| None);
 
+/// The index of the first non-finite value, if any. Checked in parallel blocks without an early exit (vectorised);
+/// the position is searched only when a block failed: a plain search was 2 % of building pydensecrf's kernels.
+pub(crate) fn first_non_finite<T: Real>(values: &[T]) -> Option<usize> {
+    use rayon::prelude::*;
+    let finite = values.par_chunks(1 << 14).all(|block| block.iter().fold(true, |ok, v| ok & v.is_finite()));
+    (!finite).then(|| values.iter().position(|v| !v.is_finite())).flatten()
+}
+
 /// Softmax in place, one value at a time (f64: the gradient checks' exact reference).
 #[inline]
 fn softmax_scalar<T: Real>(row: &mut [T]) {

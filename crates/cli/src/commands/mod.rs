@@ -101,7 +101,7 @@ pub enum LabelSource {
 /// A command-line value that must be a finite number above zero (sizes, scales, tolerances).
 pub fn positive_number<T>(text: &str) -> Result<T, String>
 where
-    T: std::str::FromStr + PartialOrd + Default + Copy + Into<f64>,
+    T: std::str::FromStr + Copy + Into<f64>,
 {
     let value: T = text.parse().map_err(|_| format!("`{text}` is not a number"))?;
     let v: f64 = value.into();
