@@ -134,6 +134,16 @@ fn eval_seg_scores_and_confusion_png() {
     assert_eq!(value(&stdout, "pixels"), "7");
     let png = image::open(&confusion).unwrap();
     assert_eq!(png.width(), 24 * 16);
+    // a.png's prediction 255 is not a class: scored as wrong, and said.
+    assert_eq!(value(&stdout, "predicted_pixels_not_a_class"), "1");
+    assert!(String::from_utf8_lossy(&out.stderr).contains("1 predicted pixels"));
+    assert!(!stdout.contains("truth_pixels_not_a_class"), "{stdout}");
+    // With --classes 2, b.png's true class 2 cannot be scored: said too, with the flag to check.
+    let out =
+        matfusion(&["eval-seg", "--pred", pred.to_str().unwrap(), "--gt", gt.to_str().unwrap(), "--classes", "2"]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    assert_eq!(value(&String::from_utf8_lossy(&out.stdout), "truth_pixels_not_a_class"), "1");
+    assert!(String::from_utf8_lossy(&out.stderr).contains("is --classes 2 right?"));
 
     // A missing prediction and a prediction of another size are one-line errors; no confusion PNG is written.
     std::fs::remove_file(&confusion).unwrap();
@@ -274,7 +284,7 @@ fn write_f32_npy(path: &Path, shape: Vec<usize>, values: Vec<f32>) {
 
 #[test]
 fn crf_smooths_noisy_unaries_and_refuses_bad_input() {
-    use matfusion_io::npy::read_npy;
+    use matfusion_io::npy::{read_npy, write_npy, NpyArray, NpyData};
     let dir = tempfile::tempdir().unwrap();
     let (w, h) = (40usize, 30usize);
     // Two colour halves; unaries slightly favour the right label, with every fifth pixel wrong.
@@ -332,7 +342,18 @@ fn crf_smooths_noisy_unaries_and_refuses_bad_input() {
     let zero = dir.path().join("zero.npy");
     write_f32_npy(&zero, vec![0, h, w], vec![]);
     assert_one_line_error(&run(args(&zero)), "zero labels");
+    // Integers are not energies (a label file given as the unary), float64 is.
+    let integers = dir.path().join("labels_as_unary.npy");
+    let as_i32 = NpyArray { shape: vec![2, h, w], data: NpyData::I32(vec![1; 2 * h * w]) };
+    write_npy(&integers, &as_i32).unwrap();
+    assert_one_line_error(&run(args(&integers)), "unary must be float32 energies, is int32");
     assert!(!out.exists(), "no output on failure");
+    let doubles = dir.path().join("u64.npy");
+    let as_f64 = NpyArray { shape: vec![2, h, w], data: NpyData::F64(unary.iter().map(|&u| u as f64).collect()) };
+    write_npy(&doubles, &as_f64).unwrap();
+    let result = run(args(&doubles));
+    assert!(result.status.success(), "{}", String::from_utf8_lossy(&result.stderr));
+    assert_eq!(read_npy(&out).unwrap().to_i64().unwrap(), labels);
 }
 
 #[test]
@@ -398,7 +419,11 @@ fn slam_bad_input() {
         matfusion(&args)
     };
     assert_one_line_error(&with_config("[icp]\nhuber_m = \"big\"\n"), "slam.toml:2");
-    assert_one_line_error(&with_config("[icp]\nno_such_field = 1\n"), "no_such_field");
+    // A key's span starts its line: the line is that one, not the one before.
+    assert_one_line_error(
+        &with_config("[icp]\nno_such_field = 1\n"),
+        "slam.toml:2: not a SLAM configuration: unknown field `no_such_field`",
+    );
     assert_one_line_error(&with_config("[pyramid]\nmin_depth_m = 3.0\nmax_depth_m = 1.0\n"), "depth range");
     assert!(!out_path.exists(), "nothing written on failure");
 }
@@ -658,8 +683,37 @@ fn run_refuses_outputs_it_cannot_own_and_fails_when_no_frame_is_usable() {
     for entry in std::fs::read_dir(data.join("depth")).unwrap() {
         std::fs::write(entry.unwrap().path(), b"garbage").unwrap();
     }
-    assert_one_line_error(&run(&out), "no frame could be tracked (4 of 4 frames unreadable; frame 0: ");
+    assert_one_line_error(
+        &run(&out),
+        "no frame could be tracked (4 of 4 frames unreadable, 0 without depth; frame 0: ",
+    );
     assert!(!out.exists() && !theirs.exists());
+}
+
+#[test]
+fn slam_skips_a_corrupt_frame_and_fails_when_no_frame_is_usable() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = tiny_room(dir.path(), "8206", "6");
+    let (data_s, traj) = (data.to_str().unwrap(), dir.path().join("traj.txt"));
+    let slam = || matfusion(&["slam", data_s, "--out", traj.to_str().unwrap()]);
+    let mut depths: Vec<PathBuf> = std::fs::read_dir(data.join("depth")).unwrap().map(|e| e.unwrap().path()).collect();
+    depths.sort();
+    // One corrupt depth image in the middle: the others are tracked, the bad one is named on stderr and counted.
+    std::fs::write(&depths[2], b"garbage").unwrap();
+    let result = slam();
+    let (stdout, stderr) = (String::from_utf8_lossy(&result.stdout), String::from_utf8_lossy(&result.stderr));
+    assert!(result.status.success(), "{stderr}");
+    assert!(stdout.contains("unreadable_frames: 1\n") && stdout.contains("tracked_frames: 5\n"), "{stdout}");
+    let name = depths[2].file_name().unwrap().to_str().unwrap();
+    assert!(stderr.contains("warning: frame 2 skipped: ") && stderr.contains(name), "{stderr}");
+    assert_eq!(std::fs::read_to_string(&traj).unwrap().lines().filter(|l| !l.starts_with('#')).count(), 5);
+    // None readable: an error naming the first, and no trajectory written over the last one.
+    std::fs::remove_file(&traj).unwrap();
+    for depth in &depths {
+        std::fs::write(depth, b"garbage").unwrap();
+    }
+    assert_one_line_error(&slam(), "no frame could be tracked (6 of 6 frames unreadable, 0 without depth; frame 0: ");
+    assert!(!traj.exists());
 }
 
 /// `report.html` is self-contained (no URL of any kind outside inline data) and, when Chromium is installed (CI

@@ -52,8 +52,39 @@ impl Error {
         Error::Parse { path: path.into(), line, message: message.into() }
     }
 
+    /// A parse error at byte `offset` of `text`, the content of `path`, for parsers that report byte spans (TOML):
+    /// names the line the offset is on, or the file only when the parser gave no position. `message` should be one
+    /// line (toml's `Display` is a multi-line snippet; pass its `message()`).
+    pub fn parse_at(path: impl Into<PathBuf>, text: &str, offset: Option<usize>, message: impl Into<String>) -> Self {
+        match offset {
+            Some(offset) => {
+                let before = &text.as_bytes()[..offset.min(text.len())];
+                Error::parse(path, before.iter().filter(|&&b| b == b'\n').count() + 1, message)
+            }
+            None => Error::format(path, message),
+        }
+    }
+
     /// A format error in `path`.
     pub fn format(path: impl Into<PathBuf>, message: impl Into<String>) -> Self {
         Error::Format { path: path.into(), message: message.into() }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_parse_error_names_the_line_of_its_offset() {
+        let text = "a = 1\nfoo = 2\n";
+        let line = |offset| match Error::parse_at("c.toml", text, offset, "bad") {
+            Error::Parse { line, .. } => Some(line),
+            _ => None,
+        };
+        // The first byte of a line is on that line (a key's span starts there), the newline on the one it ends.
+        assert_eq!([line(Some(0)), line(Some(5)), line(Some(6)), line(Some(99))], [Some(1), Some(1), Some(2), Some(3)]);
+        assert_eq!(line(None), None);
+        assert_eq!(Error::parse_at("c.toml", text, Some(6), "bad").to_string(), "c.toml:2: bad");
     }
 }

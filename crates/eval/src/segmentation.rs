@@ -16,6 +16,8 @@ pub struct ConfusionMatrix {
     classes: usize,
     /// Row-major `classes × (classes + 1)`: the extra column counts predictions that are not a class.
     counts: Vec<u64>,
+    /// Ground-truth pixels skipped because their label is neither a class nor the ignore label.
+    unscored_truth: u64,
 }
 
 /// The four scores of the seed paper's tables, fractions in 0–1.
@@ -36,7 +38,7 @@ pub struct SegmentationScores {
 impl ConfusionMatrix {
     /// An empty matrix over `classes` classes.
     pub fn new(classes: usize) -> Self {
-        ConfusionMatrix { classes, counts: vec![0; classes * (classes + 1)] }
+        ConfusionMatrix { classes, counts: vec![0; classes * (classes + 1)], unscored_truth: 0 }
     }
 
     /// Number of classes.
@@ -53,6 +55,17 @@ impl ConfusionMatrix {
         self.counts[truth * self.cols() + predicted]
     }
 
+    /// Ground-truth pixels skipped so far whose label is not a class and not the ignore label (a class count that does
+    /// not fit the labels: worth telling the user).
+    pub fn unscored_truth(&self) -> u64 {
+        self.unscored_truth
+    }
+
+    /// Scored pixels whose prediction is not a class (counted as wrong).
+    pub fn non_class_predictions(&self) -> u64 {
+        (0..self.classes).map(|i| self.count(i, self.classes)).sum()
+    }
+
     /// Adds one label image pair. Ground truth equal to `ignore` (or any value that is not a class) is skipped.
     pub fn add(&mut self, predicted: &[u8], truth: &[u8], ignore: u8) -> Result<()> {
         if predicted.len() != truth.len() {
@@ -65,6 +78,7 @@ impl ConfusionMatrix {
         let cols = self.cols();
         for (&p, &t) in predicted.iter().zip(truth) {
             if t == ignore || t as usize >= self.classes {
+                self.unscored_truth += u64::from(t != ignore);
                 continue;
             }
             let column = (p as usize).min(self.classes);

@@ -86,7 +86,8 @@ impl Preset {
 /// Reads a `camera.toml`.
 pub fn read_camera_file(path: &Path) -> Result<CameraFile> {
     let text = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
-    let file: CameraFile = toml::from_str(&text).map_err(|e| Error::format(path, e.to_string().replace('\n', " ")))?;
+    let file: CameraFile =
+        toml::from_str(&text).map_err(|e| Error::parse_at(path, &text, e.span().map(|s| s.start), e.message()))?;
     file.camera.validate().map_err(|e| Error::format(path, e.to_string()))?;
     Ok(file)
 }

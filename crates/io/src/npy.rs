@@ -32,6 +32,19 @@ pub struct NpyArray {
     pub data: NpyData,
 }
 
+impl NpyData {
+    /// NumPy's name of the element type (`float32`, …), for messages.
+    pub fn dtype_name(&self) -> &'static str {
+        match self {
+            NpyData::F32(_) => "float32",
+            NpyData::F64(_) => "float64",
+            NpyData::I32(_) => "int32",
+            NpyData::I64(_) => "int64",
+            NpyData::U8(_) => "uint8",
+        }
+    }
+}
+
 impl NpyArray {
     /// The values as f32 (converting f64 and integers).
     pub fn to_f32(&self) -> Vec<f32> {

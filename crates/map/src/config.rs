@@ -143,10 +143,11 @@ impl MapConfig {
         self.truncation_voxels * self.voxel_size
     }
 
-    /// Reads and validates a TOML file.
+    /// Reads and validates a TOML file; errors name the file and line.
     pub fn from_toml_file(path: &std::path::Path) -> Result<Self> {
         let text = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
-        let config: MapConfig = toml::from_str(&text).map_err(|e| Error::format(path, e.to_string()))?;
+        let config: MapConfig =
+            toml::from_str(&text).map_err(|e| Error::parse_at(path, &text, e.span().map(|s| s.start), e.message()))?;
         config.validate()?;
         Ok(config)
     }

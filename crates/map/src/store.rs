@@ -92,7 +92,8 @@ pub fn read_map(path: &Path) -> Result<SemanticMap> {
     }
     let config_text =
         String::from_utf8(r.vec(config_len, "config")?).map_err(|_| Error::format(path, "config is not UTF-8"))?;
-    let config: MapConfig = toml::from_str(&config_text).map_err(|e| Error::format(path, format!("config: {e}")))?;
+    let config: MapConfig =
+        toml::from_str(&config_text).map_err(|e| Error::format(path, format!("config: {}", e.message())))?;
     config.validate().map_err(|e| Error::format(path, e.to_string()))?;
     let classes = r.u32("classes")? as usize;
     if classes == 0 || classes > 255 {

@@ -86,10 +86,8 @@ impl PipelineConfig {
     /// Reads and validates a TOML file; errors name the file and line.
     pub fn from_toml_file(path: &std::path::Path) -> Result<Self> {
         let text = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
-        let config: PipelineConfig = toml::from_str(&text).map_err(|e| {
-            let line = e.span().map_or(0, |s| text[..s.start.min(text.len())].lines().count().max(1));
-            Error::parse(path, line, e.message().to_string())
-        })?;
+        let config: PipelineConfig =
+            toml::from_str(&text).map_err(|e| Error::parse_at(path, &text, e.span().map(|s| s.start), e.message()))?;
         config.validate().map_err(|e| Error::format(path, e.to_string()))?;
         Ok(config)
     }

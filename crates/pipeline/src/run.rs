@@ -143,8 +143,9 @@ struct MapperOutcome {
 }
 
 /// Runs the whole system over frames `0..frames` of `dataset`. `stop` ends reading early (the frames already read
-/// are finished and the map is complete up to them). Errors are for a broken setup only (bad configuration, a map
-/// that rejects a keyframe); unreadable frames and failed segmentations are counted and listed in the summary.
+/// are finished and the map is complete up to them). Errors are for a broken setup (bad configuration, a map that
+/// rejects a keyframe) and for a run in which no frame could be tracked (naming the first unreadable one); otherwise
+/// unreadable frames and failed segmentations are counted and listed in the summary.
 pub fn run(
     dataset: &dyn Dataset,
     frames: usize,
@@ -261,6 +262,16 @@ pub fn run(
         }
     }
     let trajectory = slam.trajectory();
+    if trajectory.is_empty() && !stop.load(Ordering::Relaxed) {
+        let first = unreadable.first().map(|(frame, reason)| format!("; frame {frame}: {reason}"));
+        return Err(Error::Invalid(format!(
+            "{}: no frame could be tracked ({} of {frames} frames unreadable, {} without depth{})",
+            dataset.root().display(),
+            unreadable.len(),
+            slam.stats().skipped_frames,
+            first.unwrap_or_default()
+        )));
+    }
     let wall_s = start.elapsed().as_secs_f64();
     let sequence_s = (last_timestamp - t0).max(1e-3);
     let ate_rmse_m = dataset.ground_truth().and_then(|gt| {

@@ -183,6 +183,11 @@ pub fn card_path(weights: &Path) -> PathBuf {
     weights.with_extension("toml")
 }
 
+/// A TOML error in `path` (content `text`) as one line naming the file and line.
+pub(crate) fn toml_error(path: &Path, text: &str, e: &toml::de::Error) -> String {
+    matfusion_core::Error::parse_at(path, text, e.span().map(|s| s.start), e.message()).to_string()
+}
+
 impl SegmentationModel {
     /// The model that ships with matfusion (see its card: `matfusion segment --model default` prints it).
     pub fn load_default(device: &Device) -> Result<Self, SegmentError> {
@@ -210,7 +215,7 @@ impl SegmentationModel {
         let text = std::fs::read_to_string(&card_file)
             .map_err(|e| SegmentError::Weights(format!("{}: cannot read the model card: {e}", card_file.display())))?;
         let card: ModelCard =
-            toml::from_str(&text).map_err(|e| SegmentError::Weights(format!("{}: {e}", card_file.display())))?;
+            toml::from_str(&text).map_err(|e| SegmentError::Weights(toml_error(&card_file, &text, &e)))?;
         Self::from_parts(card, SafetensorsStore::from_file(weights), &weights.display().to_string(), device)
     }
 

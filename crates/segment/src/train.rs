@@ -211,7 +211,7 @@ impl TrainConfig {
     pub fn from_toml_file(path: &Path) -> Result<Self, SegmentError> {
         let text = std::fs::read_to_string(path).map_err(|e| SegmentError::Data(format!("{}: {e}", path.display())))?;
         let mut table: toml::Table =
-            toml::from_str(&text).map_err(|e| SegmentError::Data(format!("{}: {e}", path.display())))?;
+            toml::from_str(&text).map_err(|e| SegmentError::Data(crate::model::toml_error(path, &text, &e)))?;
         let preset = match table.remove("preset") {
             Some(toml::Value::String(name)) => TrainConfig::preset(&name).ok_or_else(|| {
                 SegmentError::Data(format!("{}: unknown preset {name:?} (known: {:?})", path.display(), Self::PRESETS))

@@ -19,14 +19,6 @@ pub enum SlamError {
         /// What is wrong with it.
         reason: String,
     },
-    /// A frame could not be read.
-    #[error("frame {index}: {message}")]
-    Input {
-        /// Index of the frame in its sequence.
-        index: usize,
-        /// The reader's error.
-        message: String,
-    },
     /// The pose-graph solver failed (for example a graph that is not connected to the fixed node).
     #[error("pose graph: {0}")]
     PoseGraph(String),

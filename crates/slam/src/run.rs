@@ -18,6 +18,8 @@ pub struct RunReport {
     pub stats: SlamStats,
     /// Tracking time of each frame, seconds (reading excluded).
     pub frame_seconds: Vec<f64>,
+    /// Frames skipped because they could not be read or used (wrong size, bad timestamp): index and reason.
+    pub unreadable: Vec<(usize, String)>,
     /// Wall time of the whole run including reading, seconds.
     pub total_seconds: f64,
 }
@@ -45,7 +47,9 @@ impl RunReport {
 }
 
 /// Tracks frames `0..len` read by `read` (called from a reader thread, in order), calling `on_frame` after each, then
-/// optimises the pose graph once more. A read error stops the run and names the frame.
+/// optimises the pose graph once more. A frame that cannot be read or used is skipped and listed in
+/// [`RunReport::unreadable`] (a recording with a corrupt PNG in the middle is still tracked; the tracker treats the
+/// gap like a fast motion); errors of the configuration or the pose graph stop the run.
 pub fn run_sequence<E: std::fmt::Display + Send>(
     slam: &mut Slam,
     len: usize,
@@ -54,20 +58,26 @@ pub fn run_sequence<E: std::fmt::Display + Send>(
 ) -> Result<RunReport, SlamError> {
     let start = Instant::now();
     let mut frame_seconds = Vec::with_capacity(len);
+    let mut unreadable = Vec::new();
     std::thread::scope(|scope| -> Result<(), SlamError> {
         let (sender, receiver) = sync_channel(3);
         let read = &read;
         scope.spawn(move || {
             for index in 0..len {
-                let frame = read(index).map_err(|e| SlamError::Input { index, message: e.to_string() });
-                let failed = frame.is_err();
-                if sender.send(frame).is_err() || failed {
+                if sender.send((index, read(index).map_err(|e| e.to_string()))).is_err() {
                     break;
                 }
             }
         });
-        for frame in receiver {
-            let outcome = slam.track(frame?)?;
+        for (index, frame) in receiver {
+            let outcome = match frame.map(|frame| slam.track(frame)) {
+                Ok(Ok(outcome)) => outcome,
+                Err(message) | Ok(Err(SlamError::Frame { reason: message, .. })) => {
+                    unreadable.push((index, message));
+                    continue;
+                }
+                Ok(Err(e)) => return Err(e),
+            };
             frame_seconds.push(outcome.seconds);
             on_frame(&outcome);
         }
@@ -78,6 +88,7 @@ pub fn run_sequence<E: std::fmt::Display + Send>(
         trajectory: slam.trajectory(),
         stats: slam.stats().clone(),
         frame_seconds,
+        unreadable,
         total_seconds: start.elapsed().as_secs_f64(),
     })
 }

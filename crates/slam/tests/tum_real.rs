@@ -113,7 +113,7 @@ fn black_and_depthless_frames_are_lost_then_relocalised() {
 }
 
 #[test]
-fn a_frame_of_the_wrong_size_is_an_error_naming_it() {
+fn a_frame_of_the_wrong_size_is_an_error_naming_it_and_a_run_skips_unusable_frames() {
     let Some(dataset) = open() else { return };
     let mut slam = Slam::new(SlamConfig::default(), dataset.header().camera).unwrap();
     let frame = dataset.frame(0).unwrap();
@@ -127,15 +127,22 @@ fn a_frame_of_the_wrong_size_is_an_error_naming_it() {
         Err(SlamError::Frame { index: 7, reason }) => assert!(reason.contains("320"), "{reason}"),
         other => panic!("expected a frame error, got {other:?}"),
     }
-    // A read failure stops the run with the frame's index.
-    let err = run_sequence(
-        &mut slam,
-        5,
-        |i| if i < 3 { dataset.frame(i) } else { Err(matfusion_core::Error::Invalid("truncated".into())) },
-        |_| {},
-    )
-    .unwrap_err();
-    assert!(matches!(err, SlamError::Input { index: 3, .. }), "{err}");
+    // Frames that cannot be read or used are skipped and listed; the frames around them are tracked.
+    let mut slam = Slam::new(SlamConfig::default(), dataset.header().camera).unwrap();
+    let read = |i: usize| match i {
+        2 => Err(matfusion_core::Error::Invalid("truncated".into())),
+        3 => Ok(RgbdFrame { index: 3, colour: Image::filled(320, 240, 3, 0u8), ..dataset.frame(3)? }),
+        _ => dataset.frame(i),
+    };
+    let mut tracked = Vec::new();
+    let report = run_sequence(&mut slam, 6, read, |o| tracked.push((o.index, o.state))).unwrap();
+    assert_eq!(report.unreadable.len(), 2, "{:?}", report.unreadable);
+    assert_eq!(report.unreadable[0], (2, "truncated".to_string()));
+    assert_eq!(report.unreadable[1].0, 3);
+    assert!(report.unreadable[1].1.contains("320"), "{:?}", report.unreadable[1]);
+    assert!(tracked.iter().all(|&(_, state)| state == TrackingState::Tracking), "{tracked:?}");
+    assert_eq!(tracked.iter().map(|&(i, _)| i).collect::<Vec<_>>(), [0, 1, 4, 5]);
+    assert_eq!(report.trajectory.len(), 4);
 }
 
 /// Why keyframes are decided by visibility, not by correspondences: during fr1/rpy's fast turns (blur, rolling

@@ -301,7 +301,8 @@ pub fn read_scene_config(path: &Path) -> Result<SynthConfig> {
         config: SynthConfig,
     }
     let text = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
-    let file: File = toml::from_str(&text).map_err(|e| Error::format(path, e.to_string().replace('\n', " ")))?;
+    let file: File =
+        toml::from_str(&text).map_err(|e| Error::parse_at(path, &text, e.span().map(|s| s.start), e.message()))?;
     file.config.validate().map_err(|e| Error::format(path, e.to_string()))?;
     Ok(file.config)
 }

@@ -15,7 +15,7 @@ pub struct Args {
     /// Colour image: PNG/JPEG, or a `.npy` of shape (H, W, 3) uint8.
     #[arg(long)]
     image: PathBuf,
-    /// Unary energies −log p, `.npy` float32 of shape (L, H, W).
+    /// Unary energies −log p, `.npy` float32 of shape (L, H, W) (float64 is accepted and rounded to float32).
     #[arg(long)]
     unary: PathBuf,
     /// Labels out: `.npy` int32 (H, W), the argmax of Q.
@@ -88,6 +88,10 @@ pub fn run(args: &Args) -> Result<()> {
     };
     let (rgb, width, height) = read_image(&args.image)?;
     let unary = read_npy(&args.unary)?;
+    // Integers are not energies: most likely a label file given by mistake.
+    if !matches!(unary.data, NpyData::F32(_) | NpyData::F64(_)) {
+        bail!("{}: unary must be float32 energies, is {}", args.unary.display(), unary.data.dtype_name());
+    }
     let [classes, uh, uw] = unary.shape[..] else {
         bail!("{}: unary must have shape (L, H, W), has {:?}", args.unary.display(), unary.shape)
     };

@@ -73,5 +73,18 @@ pub fn run(args: &Args) -> Result<()> {
     if unmatched > 0 {
         println!("predictions_without_ground_truth: {unmatched}");
     }
+    // Labels beyond --classes usually mean the wrong class count: said, not silently dropped or scored as errors.
+    let (unscored, non_class) = (matrix.unscored_truth(), matrix.non_class_predictions());
+    if unscored > 0 {
+        println!("truth_pixels_not_a_class: {unscored}");
+        eprintln!("warning: {unscored} ground-truth pixels have labels of {} or more (not 255) and were not scored: is --classes {} right?", args.classes, args.classes);
+    }
+    if non_class > 0 {
+        println!("predicted_pixels_not_a_class: {non_class}");
+        eprintln!(
+            "warning: {non_class} predicted pixels have labels of {} or more and were scored as wrong",
+            args.classes
+        );
+    }
     Ok(())
 }

@@ -87,6 +87,18 @@ pub fn progress_bar(total: usize, what: &str) -> ProgressBar {
     bar
 }
 
+/// Says on stderr which frames were skipped as unreadable, the first few (`more` says where the rest are), where a
+/// user looks for what went wrong.
+pub fn warn_skipped_frames(unreadable: &[(usize, String)], more: &str) {
+    const LISTED: usize = 5;
+    for (frame, reason) in unreadable.iter().take(LISTED) {
+        eprintln!("warning: frame {frame} skipped: {reason}");
+    }
+    if unreadable.len() > LISTED {
+        eprintln!("warning: {} more frames skipped ({more})", unreadable.len() - LISTED);
+    }
+}
+
 /// Where keyframe class probabilities come from.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
 pub enum LabelSource {

@@ -12,7 +12,7 @@ use matfusion_pipeline::{
 };
 
 use super::segment::ModelArgs;
-use super::{progress_bar, LabelSource};
+use super::{progress_bar, warn_skipped_frames, LabelSource};
 
 /// Arguments of `run`.
 #[derive(clap::Args)]
@@ -88,24 +88,7 @@ pub fn run(args: &Args) -> Result<()> {
     })?;
     bar.finish_and_clear();
     let s = &result.summary;
-    if s.frames_tracked == 0 && !s.interrupted {
-        let first = s.unreadable_frames.first().map(|(frame, reason)| format!("; frame {frame}: {reason}"));
-        anyhow::bail!(
-            "{}: no frame could be tracked ({} of {} frames unreadable{})",
-            args.input.dataset.display(),
-            s.unreadable_frames.len(),
-            s.frames,
-            first.unwrap_or_default()
-        );
-    }
-    // Skipped frames are part of the summary; said on stderr as well, where a user looks for what went wrong.
-    const LISTED: usize = 5;
-    for (frame, reason) in s.unreadable_frames.iter().take(LISTED) {
-        eprintln!("warning: frame {frame} skipped: {reason}");
-    }
-    if s.unreadable_frames.len() > LISTED {
-        eprintln!("warning: {} more frames skipped (summary.json lists them)", s.unreadable_frames.len() - LISTED);
-    }
+    warn_skipped_frames(&s.unreadable_frames, "summary.json lists them");
     let written = write_folder_atomically(&args.out, |dir| {
         let written = write_run(dir, &result, &config)?;
         write_run_report(&dir.join("report.html"), &result, written.material_areas_m2, dataset.as_ref())?;

@@ -8,7 +8,7 @@ use matfusion_eval::{absolute_trajectory_error, relative_pose_error};
 use matfusion_io::write_tum_trajectory;
 use matfusion_slam::{run_sequence, RunReport, Slam, SlamConfig};
 
-use super::progress_bar;
+use super::{progress_bar, warn_skipped_frames};
 
 /// Arguments of `slam`.
 #[derive(clap::Args)]
@@ -34,9 +34,8 @@ pub struct Args {
 pub fn read_config(path: &Path) -> Result<SlamConfig> {
     let text = std::fs::read_to_string(path).with_context(|| format!("{}: cannot read", path.display()))?;
     let config: SlamConfig = toml::from_str(&text).map_err(|e| {
-        // toml's Display is a multi-line snippet; errors here are one line naming file and line.
-        let line = e.span().map_or(0, |s| text[..s.start.min(text.len())].lines().count().max(1));
-        anyhow::anyhow!("{}:{line}: not a SLAM configuration: {}", path.display(), e.message())
+        let message = format!("not a SLAM configuration: {}", e.message());
+        matfusion_core::Error::parse_at(path, &text, e.span().map(|s| s.start), message)
     })?;
     config.validate().with_context(|| path.display().to_string())?;
     Ok(config)
@@ -58,12 +57,16 @@ pub fn run(args: &Args) -> Result<()> {
     let report = run_sequence(&mut slam, frames, |i| dataset.frame(i), |_| bar.inc(1))?;
     bar.finish_and_clear();
     if report.trajectory.is_empty() {
+        let first = report.unreadable.first().map(|(frame, reason)| format!("; frame {frame}: {reason}"));
         anyhow::bail!(
-            "{}: no frame could be tracked ({} skipped without depth)",
+            "{}: no frame could be tracked ({} of {frames} frames unreadable, {} without depth{})",
             args.input.dataset.display(),
-            report.stats.skipped_frames
+            report.unreadable.len(),
+            report.stats.skipped_frames,
+            first.unwrap_or_default()
         );
     }
+    warn_skipped_frames(&report.unreadable, "counted in `unreadable_frames`");
     let poses: Vec<StampedPose> = report
         .trajectory
         .iter()
@@ -93,6 +96,7 @@ fn print_report(report: &RunReport) {
     println!("keyframes_promoted: {}", s.keyframes_promoted);
     println!("lost_frames: {}", s.lost_frames);
     println!("skipped_frames: {}", s.skipped_frames);
+    println!("unreadable_frames: {}", report.unreadable.len());
     println!("relocalisations: {}", s.relocalisations);
     println!("ransac_initialised: {}", s.ransac_initialised);
     println!("cross_checks: {}", s.cross_checks);
