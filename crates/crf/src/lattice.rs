@@ -15,6 +15,28 @@ use rayon::prelude::*;
 use crate::real::Real;
 use crate::CrfError;
 
+/// Evaluates `$call` with the constants `$dim` = d and `$vertices` = d + 1 for the feature dimensions the system's
+/// kernels use (2: smoothness, 3: xyz, 5: bilateral, 6: depth-aware), where the per-vertex loops unroll; both are 0
+/// for any other d, which takes the loops' run-time bounds. One place for the choice of the specialised dimensions.
+macro_rules! with_simplex_size {
+    ($d:expr, $dim:ident, $vertices:ident => $call:expr) => {
+        match $d {
+            2 => with_simplex_size!(@ 2, 3, $dim, $vertices, $call),
+            3 => with_simplex_size!(@ 3, 4, $dim, $vertices, $call),
+            5 => with_simplex_size!(@ 5, 6, $dim, $vertices, $call),
+            6 => with_simplex_size!(@ 6, 7, $dim, $vertices, $call),
+            _ => with_simplex_size!(@ 0, 0, $dim, $vertices, $call),
+        }
+    };
+    (@ $d:literal, $v:literal, $dim:ident, $vertices:ident, $call:expr) => {{
+        #[allow(dead_code)]
+        const $dim: usize = $d;
+        #[allow(dead_code)]
+        const $vertices: usize = $v;
+        $call
+    }};
+}
+
 mod padded;
 mod simplex8;
 pub use padded::PaddedWorkspace;
@@ -53,7 +75,7 @@ const SLICE_BLOCK: usize = 512;
 /// s (both ways).
 #[inline(always)]
 fn diagonal(b: &[f32], paths: &[f64]) -> f32 {
-    let alpha = 1.0 / (1.0 + halves()[b.len() - 1]);
+    let alpha = slice_alpha(b.len() - 1);
     let (mut sum, mut next) = (0.0f64, 0);
     for (r, &br) in b.iter().enumerate() {
         let br = br as f64;
@@ -65,6 +87,14 @@ fn diagonal(b: &[f32], paths: &[f64]) -> f32 {
         }
     }
     (alpha * sum) as f32
+}
+
+/// The slice's factor α = 1 / (1 + 2^-d) of a d-dimensional lattice (Adams et al.: the blur's 1-2-1 kernels along
+/// the d + 1 directions leave a constant scaled by 1 + 2^-d; slicing divides that out). One place for the filters,
+/// the filter of ones and the self weights' diagonal.
+#[inline]
+pub(crate) fn slice_alpha(d: usize) -> f64 {
+    1.0 / (1.0 + halves()[d])
 }
 
 /// 2^-k for a path of k steps (`powi` with a run-time exponent is a library call per path).
@@ -206,13 +236,7 @@ impl Lattice {
             .zip(weight.par_chunks_mut(piece * v))
             .zip(step_axis.par_chunks_mut(piece * v))
             .zip(features.par_chunks(piece * d))
-            .map(|(((vx, w), a), f)| match d {
-                2 => number_piece::<2, W>(f, d, &scales, vx, w, a),
-                3 => number_piece::<3, W>(f, d, &scales, vx, w, a),
-                5 => number_piece::<5, W>(f, d, &scales, vx, w, a),
-                6 => number_piece::<6, W>(f, d, &scales, vx, w, a),
-                _ => number_piece::<0, W>(f, d, &scales, vx, w, a),
-            })
+            .map(|(((vx, w), a), f)| with_simplex_size!(d, D, _V => number_piece::<D, W>(f, d, &scales, vx, w, a)))
             .collect::<Result<_, _>>()?;
         let mut index = KeyMap::<W>::with_capacity_and_hasher(local_keys[0].len() * 2, Default::default());
         let mut point_keys: Vec<Key<W>> = Vec::with_capacity(local_keys[0].len() * 2);
@@ -549,7 +573,7 @@ impl Lattice {
             );
             std::mem::swap(&mut values, &mut next);
         }
-        let scale = (1.0 / (1.0 + 2f64.powi(-(d as i32)))) as f32;
+        let scale = slice_alpha(d) as f32;
         let mut out = vec![0f32; n];
         out.par_chunks_mut(SLICE_BLOCK).enumerate().for_each(|(b, block)| {
             for (k, o) in block.iter_mut().enumerate() {
@@ -680,7 +704,7 @@ impl Lattice {
         }
         workspace.a = values;
         workspace.b = next;
-        workspace.alpha = 1.0 / (1.0 + 2f64.powi(-(d as i32)));
+        workspace.alpha = slice_alpha(d);
     }
 
     /// The last phase for point `i`: `out = s_out_i (α Σ_r b_r V(v_r) − w_self_i s_in_i x_i)`, from the blurred

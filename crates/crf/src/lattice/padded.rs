@@ -6,7 +6,7 @@
 use rayon::prelude::*;
 use wide::f32x8;
 
-use super::{sum_partials, Lattice, Scaling, NONE};
+use super::{slice_alpha, sum_partials, Lattice, Scaling, NONE};
 use crate::simd::{axpy_row, load_row_masked, Row};
 
 /// Lattice points per parallel task of a blur step.
@@ -43,13 +43,7 @@ impl Lattice {
             let rows = buffer.as_chunks_mut::<V>().0;
             // Both ends clamped: with more threads than the image has chunks of points, the last ones are empty.
             let points = (t * chunk).min(n)..((t + 1) * chunk).min(n);
-            match d {
-                2 => self.splat_points::<V, 3>(q, classes, tail, input_scale, points, rows),
-                3 => self.splat_points::<V, 4>(q, classes, tail, input_scale, points, rows),
-                5 => self.splat_points::<V, 6>(q, classes, tail, input_scale, points, rows),
-                6 => self.splat_points::<V, 7>(q, classes, tail, input_scale, points, rows),
-                _ => self.splat_points::<V, 0>(q, classes, tail, input_scale, points, rows),
-            }
+            with_simplex_size!(d, _D, R => self.splat_points::<V, R>(q, classes, tail, input_scale, points, rows))
         });
         workspace.values.resize(m * V, f32x8::ZERO);
         workspace.next.resize(m * V, f32x8::ZERO);
@@ -85,7 +79,7 @@ impl Lattice {
         }
         workspace.values = values;
         workspace.next = next;
-        workspace.alpha = (1.0 / (1.0 + 2f64.powi(-(d as i32)))) as f32;
+        workspace.alpha = slice_alpha(d) as f32;
     }
 
     /// Splats `points` into `rows`, each through its `R` simplex vertices (0: d + 1 found at run time). With
@@ -152,13 +146,7 @@ impl<'a, const V: usize> Slicer<'a, V> {
     #[inline(always)]
     pub(crate) fn add_messages(&self, first: usize, acc: &mut [Row<V>], q: impl Fn(usize) -> Row<V>) {
         // The same branch for every call on a lattice: predicted, and it lets the vertex loop unroll.
-        match self.lattice.d {
-            2 => self.add_messages_of::<3>(first, acc, &q),
-            3 => self.add_messages_of::<4>(first, acc, &q),
-            5 => self.add_messages_of::<6>(first, acc, &q),
-            6 => self.add_messages_of::<7>(first, acc, &q),
-            _ => self.add_messages_of::<0>(first, acc, &q),
-        }
+        with_simplex_size!(self.lattice.d, _D, R => self.add_messages_of::<R>(first, acc, &q))
     }
 
     #[inline(always)]
