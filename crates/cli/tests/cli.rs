@@ -410,6 +410,10 @@ fn slam_bad_input() {
     let out_path = tmp.path().join("traj.txt");
     let out = matfusion(&["slam", "/no/such/folder", "--out", out_path.to_str().unwrap()]);
     assert_one_line_error(&out, "/no/such/folder");
+    // An output in a folder that does not exist is refused before the run, not after it.
+    let lost = tmp.path().join("no_such_dir/traj.txt");
+    let out = matfusion(&["slam", "/no/such/folder", "--out", lost.to_str().unwrap()]);
+    assert_one_line_error(&out, "no_such_dir does not exist");
     let Some(dir) = shared("tum_fr1_rpy_head") else { return };
     let config = tmp.path().join("slam.toml");
     let with_config = |text: &str| {

@@ -105,6 +105,19 @@ fn staging_path(out: &Path) -> PathBuf {
     PathBuf::from(format!("{}.partial", out.display()))
 }
 
+/// Whether `path` can take a file from [`write_atomic`]: not a folder, in a folder that exists. Commands that write one
+/// file at the end of a long run check this before the run, so that a mistyped path does not cost the run.
+pub fn check_output_file(path: &Path) -> Result<()> {
+    if path.is_dir() {
+        return Err(Error::format(path, "is a folder; the output is a file"));
+    }
+    let parent = path.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new("."));
+    if !parent.is_dir() {
+        return Err(Error::format(path, format!("the folder {} does not exist", parent.display())));
+    }
+    Ok(())
+}
+
 /// Whether `out` can take a folder from [`write_folder_atomically`]: absent or an empty folder, with no
 /// `<out>.partial` of someone else's beside it. Commands check this before their work, not only when they write.
 pub fn check_output_folder(out: &Path) -> Result<()> {
@@ -207,5 +220,15 @@ mod tests {
         std::fs::write(&file, "x").unwrap();
         assert!(check_output_folder(&file).unwrap_err().to_string().contains("not a folder"));
         assert!(check_output_folder(&out).unwrap_err().to_string().contains("not empty"));
+    }
+
+    #[test]
+    fn an_output_file_needs_an_existing_folder_and_must_not_be_one() {
+        let dir = tempfile::tempdir().unwrap();
+        assert!(check_output_file(&dir.path().join("traj.txt")).is_ok());
+        assert!(check_output_file(Path::new("relative.txt")).is_ok());
+        let err = check_output_file(&dir.path().join("missing/traj.txt")).unwrap_err().to_string();
+        assert!(err.contains("missing") && err.contains("does not exist"), "{err}");
+        assert!(check_output_file(dir.path()).unwrap_err().to_string().contains("is a folder"));
     }
 }

@@ -5,6 +5,7 @@ use std::path::{Path, PathBuf};
 use anyhow::{Context, Result};
 use matfusion_core::{StampedPose, Trajectory};
 use matfusion_eval::{absolute_trajectory_error, relative_pose_error};
+use matfusion_io::atomic::check_output_file;
 use matfusion_io::write_tum_trajectory;
 use matfusion_slam::{run_sequence, RunReport, Slam, SlamConfig};
 
@@ -50,6 +51,7 @@ pub fn run(args: &Args) -> Result<()> {
     if args.no_loops {
         config.loops.enabled = false;
     }
+    check_output_file(&args.out)?;
     let dataset = args.input.open()?;
     let frames = args.max_frames.map_or(dataset.len(), |n| n.min(dataset.len()));
     let mut slam = Slam::new(config, dataset.header().camera)?;
