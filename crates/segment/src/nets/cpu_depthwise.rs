@@ -144,8 +144,12 @@ impl Depthwise {
         let [oh, ow] = self.output_hw().unwrap_or([0, 0]);
         let (qh, qw) = ((self.height + top + bottom).div_ceil(s), (self.width + left + right).div_ceil(s));
         let phase_len = qh * qw;
-        scratch.clear();
-        scratch.resize(s * s * phase_len + oh * qw, 0.0);
+        // The phases' padding must be zero; their interior and the sums are written before every read. A thread's
+        // scratch holds one size within a call, so it is zeroed once, when made, not for every plane.
+        if scratch.len() != s * s * phase_len + oh * qw {
+            scratch.clear();
+            scratch.resize(s * s * phase_len + oh * qw, 0.0);
+        }
         let (phases, acc) = scratch.split_at_mut(s * s * phase_len);
         for (y, source) in input.chunks_exact(self.width).enumerate() {
             let py = y + top;
