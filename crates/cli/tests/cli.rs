@@ -346,7 +346,7 @@ fn crf_smooths_noisy_unaries_and_refuses_bad_input() {
     let integers = dir.path().join("labels_as_unary.npy");
     let as_i32 = NpyArray { shape: vec![2, h, w], data: NpyData::I32(vec![1; 2 * h * w]) };
     write_npy(&integers, &as_i32).unwrap();
-    assert_one_line_error(&run(args(&integers)), "unary must be float32 energies, is int32");
+    assert_one_line_error(&run(args(&integers)), "unary must be float32 (or float64) energies, is int32");
     assert!(!out.exists(), "no output on failure");
     let doubles = dir.path().join("u64.npy");
     let as_f64 = NpyArray { shape: vec![2, h, w], data: NpyData::F64(unary.iter().map(|&u| u as f64).collect()) };
@@ -708,6 +708,7 @@ fn slam_skips_a_corrupt_frame_and_fails_when_no_frame_is_usable() {
     let (stdout, stderr) = (String::from_utf8_lossy(&result.stdout), String::from_utf8_lossy(&result.stderr));
     assert!(result.status.success(), "{stderr}");
     assert!(stdout.contains("unreadable_frames: 1\n") && stdout.contains("tracked_frames: 5\n"), "{stdout}");
+    assert_eq!(value(&stdout, "frames"), "6");
     let name = depths[2].file_name().unwrap().to_str().unwrap();
     assert!(stderr.contains("warning: frame 2 skipped: ") && stderr.contains(name), "{stderr}");
     assert_eq!(std::fs::read_to_string(&traj).unwrap().lines().filter(|l| !l.starts_with('#')).count(), 5);

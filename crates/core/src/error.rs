@@ -59,7 +59,9 @@ impl Error {
         match offset {
             Some(offset) => {
                 let before = &text.as_bytes()[..offset.min(text.len())];
-                Error::parse(path, before.iter().filter(|&&b| b == b'\n').count() + 1, message)
+                // An error at the end of the text (after its last newline) is on its last line.
+                let line = (before.iter().filter(|&&b| b == b'\n').count() + 1).min(text.lines().count().max(1));
+                Error::parse(path, line, message)
             }
             None => Error::format(path, message),
         }
@@ -82,8 +84,9 @@ mod tests {
             Error::Parse { line, .. } => Some(line),
             _ => None,
         };
-        // The first byte of a line is on that line (a key's span starts there), the newline on the one it ends.
-        assert_eq!([line(Some(0)), line(Some(5)), line(Some(6)), line(Some(99))], [Some(1), Some(1), Some(2), Some(3)]);
+        // The first byte of a line is on that line (a key's span starts there), the newline on the one it ends, the
+        // end of the text on the last line.
+        assert_eq!([line(Some(0)), line(Some(5)), line(Some(6)), line(Some(99))], [Some(1), Some(1), Some(2), Some(2)]);
         assert_eq!(line(None), None);
         assert_eq!(Error::parse_at("c.toml", text, Some(6), "bad").to_string(), "c.toml:2: bad");
     }

@@ -8,10 +8,10 @@
 //! Reproducibility: a result is the same bit for bit from run to run with the same number of rayon threads. The
 //! splat adds each thread's share of the pixels into that thread's own buffer and sums the buffers afterwards
 //! (no atomics), so another thread count adds in another order and can change the last bits of an f32 result
-//! (and a label only where two classes tie to those bits). The exponential's polynomial and the eight-lane splat,
-//! blur and slice use fused multiply-adds (`wide`'s `mul_add`: one instruction on the x86-64-v3 target of
-//! `.cargo/config.toml`, a multiply and an add without FMA), so a build for a CPU without FMA differs in the same
-//! last bits.
+//! (and a label only where two classes tie to those bits). The eight-lane code (the exponential's polynomial, the
+//! splat, blur and slice) uses `wide`'s `mul_add`: one fused instruction on the x86-64-v3 target of
+//! `.cargo/config.toml`, a multiply and an add without FMA, so a build for a CPU without FMA differs in the same last
+//! bits (the scalar code's `f32::mul_add` is fused on every target).
 #![deny(missing_docs)]
 
 pub mod kernel;

@@ -108,10 +108,14 @@ fn staging_path(out: &Path) -> PathBuf {
 /// Whether `path` can take a file from [`write_atomic`]: not a folder, in a folder that exists. Commands that write one
 /// file at the end of a long run check this before the run, so that a mistyped path does not cost the run.
 pub fn check_output_file(path: &Path) -> Result<()> {
-    if path.is_dir() {
-        return Err(Error::format(path, "is a folder; the output is a file"));
+    // `Path` drops a trailing slash: `new/` would pass as the file `new` in the current folder.
+    if path.is_dir() || path.as_os_str().to_string_lossy().ends_with('/') {
+        return Err(Error::format(path, "names a folder; the output is a file"));
     }
     let parent = path.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new("."));
+    if parent.exists() && !parent.is_dir() {
+        return Err(Error::format(path, format!("{} is not a folder", parent.display())));
+    }
     if !parent.is_dir() {
         return Err(Error::format(path, format!("the folder {} does not exist", parent.display())));
     }
@@ -229,6 +233,12 @@ mod tests {
         assert!(check_output_file(Path::new("relative.txt")).is_ok());
         let err = check_output_file(&dir.path().join("missing/traj.txt")).unwrap_err().to_string();
         assert!(err.contains("missing") && err.contains("does not exist"), "{err}");
-        assert!(check_output_file(dir.path()).unwrap_err().to_string().contains("is a folder"));
+        assert!(check_output_file(dir.path()).unwrap_err().to_string().contains("names a folder"));
+        let new_folder = format!("{}/new/", dir.path().display());
+        assert!(check_output_file(Path::new(&new_folder)).unwrap_err().to_string().contains("names a folder"));
+        let file = dir.path().join("file.txt");
+        std::fs::write(&file, "x").unwrap();
+        let err = check_output_file(&file.join("traj.txt")).unwrap_err().to_string();
+        assert!(err.contains("file.txt is not a folder"), "{err}");
     }
 }

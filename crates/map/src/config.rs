@@ -143,7 +143,7 @@ impl MapConfig {
         self.truncation_voxels * self.voxel_size
     }
 
-    /// Reads and validates a TOML file; errors name the file and line.
+    /// Reads and validates a TOML file; a parse error names the file and line.
     pub fn from_toml_file(path: &std::path::Path) -> Result<Self> {
         let text = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
         let config: MapConfig =

@@ -99,6 +99,7 @@ fn tum() {
         config.loops.enabled = loops;
         let mut slam = Slam::new(config, dataset.header().camera).expect("config");
         let report = run_sequence(&mut slam, dataset.len(), |i| dataset.frame(i), |_| {}).expect("runs");
+        assert!(report.unreadable.is_empty(), "unreadable frames: {:?}", report.unreadable);
         print_run(name, &report, &ground_truth);
         if loops {
             ours_ms = report.median_ms();

@@ -46,8 +46,8 @@ impl RunReport {
     }
 }
 
-/// Tracks frames `0..len` read by `read` (called from a reader thread, in order), calling `on_frame` after each, then
-/// optimises the pose graph once more. A frame that cannot be read or used is skipped and listed in
+/// Tracks frames `0..len` read by `read` (called from a reader thread, in order), calling `on_frame` after each frame
+/// given to the tracker (not for those listed as unreadable), then optimises the pose graph once more. A frame that cannot be read or used is skipped and listed in
 /// [`RunReport::unreadable`] (a recording with a corrupt PNG in the middle is still tracked; the tracker treats the
 /// gap like a fast motion); errors of the configuration or the pose graph stop the run.
 pub fn run_sequence<E: std::fmt::Display + Send>(

@@ -21,6 +21,7 @@ fn fr1_rpy_head_is_tracked_within_the_ate_bound() {
     let ground_truth = dataset.header().ground_truth.clone().expect("fr1/rpy has ground truth");
     let mut slam = Slam::new(SlamConfig::default(), dataset.header().camera).unwrap();
     let report = run_sequence(&mut slam, dataset.len(), |i| dataset.frame(i), |_| {}).unwrap();
+    assert!(report.unreadable.is_empty(), "{:?}", report.unreadable);
     assert_eq!(report.trajectory.len(), 240, "every frame tracked: {:?}", report.stats);
     assert_eq!(report.stats.lost_frames, 0);
     assert!(report.stats.loop_closures > 0, "fr1/rpy revisits its views: {:?}", report.stats);

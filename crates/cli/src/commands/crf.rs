@@ -90,7 +90,7 @@ pub fn run(args: &Args) -> Result<()> {
     let unary = read_npy(&args.unary)?;
     // Integers are not energies: most likely a label file given by mistake.
     if !matches!(unary.data, NpyData::F32(_) | NpyData::F64(_)) {
-        bail!("{}: unary must be float32 energies, is {}", args.unary.display(), unary.data.dtype_name());
+        bail!("{}: unary must be float32 (or float64) energies, is {}", args.unary.display(), unary.data.dtype_name());
     }
     let [classes, uh, uw] = unary.shape[..] else {
         bail!("{}: unary must have shape (L, H, W), has {:?}", args.unary.display(), unary.shape)

@@ -73,7 +73,8 @@ pub fn run(args: &Args) -> Result<()> {
     if unmatched > 0 {
         println!("predictions_without_ground_truth: {unmatched}");
     }
-    // Labels beyond --classes usually mean the wrong class count: said, not silently dropped or scored as errors.
+    // Labels beyond --classes usually mean the wrong class count: such ground truth is not scored and such
+    // predictions are scored as wrong, as before, but now said.
     let (unscored, non_class) = (matrix.unscored_truth(), matrix.non_class_predictions());
     if unscored > 0 {
         println!("truth_pixels_not_a_class: {unscored}");

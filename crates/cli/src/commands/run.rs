@@ -85,8 +85,9 @@ pub fn run(args: &Args) -> Result<()> {
     let result = run_pipeline(dataset.as_ref(), frames, &config, segmenter, schedule, &stop, |p| {
         bar.set_position(p.frames as u64);
         bar.set_message(format!("real-time factor {:.2}", p.realtime_factor));
-    })?;
+    });
     bar.finish_and_clear();
+    let result = result?;
     let s = &result.summary;
     warn_skipped_frames(&s.unreadable_frames, "summary.json lists them");
     let written = write_folder_atomically(&args.out, |dir| {

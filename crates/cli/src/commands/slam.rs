@@ -89,7 +89,8 @@ pub fn run(args: &Args) -> Result<()> {
 
 fn print_report(report: &RunReport) {
     let s = &report.stats;
-    println!("frames: {}", s.frames);
+    // Every frame of the run, as `run` counts them (the tracker's count leaves out the unreadable ones).
+    println!("frames: {}", s.frames + report.unreadable.len());
     println!("tracked_frames: {}", report.trajectory.len());
     println!("keyframes: {}", s.keyframes);
     println!("loop_closures: {}", s.loop_closures);
