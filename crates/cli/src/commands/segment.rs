@@ -143,28 +143,29 @@ fn output_stems(images: &[PathBuf], out: &Path, probs: bool) -> Result<Vec<Strin
         names
     };
     let mut stems: Vec<String> = Vec::with_capacity(images.len());
-    let mut written: Vec<(String, usize)> = Vec::new();
+    // Each output name with the image that writes it (a map: lists of thousands of frames are common).
+    let mut written: std::collections::HashMap<String, usize> = std::collections::HashMap::new();
     for (k, path) in images.iter().enumerate() {
         if !path.is_file() {
             bail!("{}: no such image file", path.display());
         }
         let stem = path.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_else(|| "image".into());
         for name in names(&stem) {
-            if let Some((_, j)) = written.iter().find(|(n, _)| *n == name) {
+            if let Some(&j) = written.get(&name) {
                 bail!(
                     "{} and {} would both write {name} into {}: segment them into different folders",
-                    images[*j].display(),
+                    images[j].display(),
                     path.display(),
                     out.display()
                 );
             }
-            written.push((name, k));
+            written.insert(name, k);
         }
         stems.push(stem);
     }
     if let Ok(out) = out.canonicalize() {
-        let inputs: Vec<PathBuf> = images.iter().filter_map(|p| p.canonicalize().ok()).collect();
-        if let Some(output) = written.iter().map(|(name, _)| out.join(name)).find(|o| inputs.contains(o)) {
+        let inputs: std::collections::HashSet<PathBuf> = images.iter().filter_map(|p| p.canonicalize().ok()).collect();
+        if let Some(output) = written.keys().map(|name| out.join(name)).find(|o| inputs.contains(o)) {
             bail!("{}: an output of segment would replace this input image; choose another --out", output.display());
         }
     }
