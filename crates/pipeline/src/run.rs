@@ -263,14 +263,13 @@ pub fn run(
     }
     let trajectory = slam.trajectory();
     if trajectory.is_empty() && !stop.load(Ordering::Relaxed) {
-        let first = unreadable.first().map(|(frame, reason)| format!("; frame {frame}: {reason}"));
-        return Err(Error::Invalid(format!(
-            "{}: no frame could be tracked ({} of {frames} frames unreadable, {} without depth{})",
-            dataset.root().display(),
-            unreadable.len(),
-            slam.stats().skipped_frames,
-            first.unwrap_or_default()
-        )));
+        let nothing = matfusion_slam::SlamError::NothingTracked {
+            frames,
+            unreadable: unreadable.len(),
+            without_depth: slam.stats().skipped_frames,
+            first_unreadable: unreadable.first().cloned(),
+        };
+        return Err(Error::Invalid(format!("{}: {nothing}", dataset.root().display())));
     }
     let wall_s = start.elapsed().as_secs_f64();
     let sequence_s = (last_timestamp - t0).max(1e-3);

@@ -47,9 +47,10 @@ impl RunReport {
 }
 
 /// Tracks frames `0..len` read by `read` (called from a reader thread, in order), calling `on_frame` after each frame
-/// given to the tracker (not for those listed as unreadable), then optimises the pose graph once more. A frame that cannot be read or used is skipped and listed in
-/// [`RunReport::unreadable`] (a recording with a corrupt PNG in the middle is still tracked; the tracker treats the
-/// gap like a fast motion); errors of the configuration or the pose graph stop the run.
+/// given to the tracker (not for those listed as unreadable), then optimises the pose graph once more. A frame that
+/// cannot be read or used is skipped and listed in [`RunReport::unreadable`] (a recording with a corrupt PNG in the
+/// middle is still tracked; the tracker treats the gap like a fast motion); errors of the configuration or the pose
+/// graph stop the run, and so does a run without one tracked frame ([`SlamError::NothingTracked`]).
 pub fn run_sequence<E: std::fmt::Display + Send>(
     slam: &mut Slam,
     len: usize,
@@ -84,8 +85,17 @@ pub fn run_sequence<E: std::fmt::Display + Send>(
         Ok(())
     })?;
     slam.finish()?;
+    let trajectory = slam.trajectory();
+    if trajectory.is_empty() {
+        return Err(SlamError::NothingTracked {
+            frames: len,
+            unreadable: unreadable.len(),
+            without_depth: slam.stats().skipped_frames,
+            first_unreadable: unreadable.into_iter().next(),
+        });
+    }
     Ok(RunReport {
-        trajectory: slam.trajectory(),
+        trajectory,
         stats: slam.stats().clone(),
         frame_seconds,
         unreadable,

@@ -144,6 +144,16 @@ fn a_frame_of_the_wrong_size_is_an_error_naming_it_and_a_run_skips_unusable_fram
     assert!(tracked.iter().all(|&(_, state)| state == TrackingState::Tracking), "{tracked:?}");
     assert_eq!(tracked.iter().map(|&(i, _)| i).collect::<Vec<_>>(), [0, 1, 4, 5]);
     assert_eq!(report.trajectory.len(), 4);
+    // No frame usable: an error that names the first reason, not an empty report.
+    let mut slam = Slam::new(SlamConfig::default(), dataset.header().camera).unwrap();
+    let unreadable = |i: usize| Err::<RgbdFrame, _>(format!("frame {i} truncated"));
+    match run_sequence(&mut slam, 3, unreadable, |_| {}) {
+        Err(e @ SlamError::NothingTracked { frames: 3, unreadable: 3, without_depth: 0, .. }) => assert_eq!(
+            e.to_string(),
+            "no frame could be tracked (3 of 3 frames unreadable, 0 without depth; frame 0: frame 0 truncated)"
+        ),
+        other => panic!("expected NothingTracked, got {other:?}"),
+    }
 }
 
 /// Why keyframes are decided by visibility, not by correspondences: during fr1/rpy's fast turns (blur, rolling

@@ -56,18 +56,9 @@ pub fn run(args: &Args) -> Result<()> {
     let frames = args.max_frames.map_or(dataset.len(), |n| n.min(dataset.len()));
     let mut slam = Slam::new(config, dataset.header().camera)?;
     let bar = progress_bar(frames, "tracking");
-    let report = run_sequence(&mut slam, frames, |i| dataset.frame(i), |_| bar.inc(1))?;
+    let report = run_sequence(&mut slam, frames, |i| dataset.frame(i), |_| bar.inc(1));
     bar.finish_and_clear();
-    if report.trajectory.is_empty() {
-        let first = report.unreadable.first().map(|(frame, reason)| format!("; frame {frame}: {reason}"));
-        anyhow::bail!(
-            "{}: no frame could be tracked ({} of {frames} frames unreadable, {} without depth{})",
-            args.input.dataset.display(),
-            report.unreadable.len(),
-            report.stats.skipped_frames,
-            first.unwrap_or_default()
-        );
-    }
+    let report = report.with_context(|| args.input.dataset.display().to_string())?;
     warn_skipped_frames(&report.unreadable, "counted in `unreadable_frames`");
     let poses: Vec<StampedPose> = report
         .trajectory
