@@ -606,6 +606,20 @@ fn segment_and_classify_with_the_built_in_model() {
         "/no/model.safetensors: no such weights file",
     );
     assert_one_line_error(&matfusion(&["classify", image_s, "--size", "123"]), "--size 123");
+    // A GPU in a build without one, and a device that does not exist, are refused before any work.
+    if !matfusion_segment::ComputeDevice::CUDA_BUILT {
+        assert_one_line_error(
+            &matfusion(&["classify", image_s, "--device", "cuda:1"]),
+            "rebuild with `--features cuda`",
+        );
+        let out = dir.path().join("never");
+        let train = ["train", "--preset", "seed-gpu", "--out", out.to_str().unwrap()];
+        assert_one_line_error(&matfusion(&train), "cuda:0: this matfusion was built without GPU support");
+        assert!(!out.exists());
+    }
+    let tpu = matfusion(&["classify", image_s, "--device", "tpu"]);
+    assert!(!tpu.status.success() && tpu.stdout.is_empty());
+    assert!(String::from_utf8_lossy(&tpu.stderr).contains("expected cpu, cuda or cuda:N"));
 
     // The CRF-RNN on a coarser grid: labels of the image's size; a factor outside 1–8 is refused.
     let coarse = dir.path().join("seg_coarse");

@@ -63,8 +63,9 @@ pub const RUN_CRF_SUBSAMPLE: usize = 2;
 impl NetworkSegmenter {
     /// Loads `default` or a `.safetensors` model; its classes must be the 23 materials in matfusion's order. Its
     /// CRF-RNN runs on the grid of [`RUN_CRF_SUBSAMPLE`]; [`NetworkSegmenter::with_crf_subsample`] changes that.
-    pub fn load(spec: &str) -> Result<Self> {
-        let device = burn::tensor::Device::flex();
+    /// `device`: where the network runs (`matfusion_segment::ComputeDevice::burn_device`; `Device::flex()` is the
+    /// CPU).
+    pub fn load(spec: &str, device: burn::tensor::Device) -> Result<Self> {
         let model = matfusion_segment::SegmentationModel::load(spec, &device)
             .map_err(|e| Error::Invalid(format!("model {spec}: {e}")))?;
         if !model.has_material_classes() {

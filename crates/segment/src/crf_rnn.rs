@@ -23,8 +23,9 @@ use crate::crf_rnn_host::{
 };
 use crate::SegmentError;
 
-/// The CRF-RNN operation: `Q = CRF-RNN(logits; W, μ | image)`.
-#[backend_extension(Flex, Autodiff)]
+/// The CRF-RNN operation: `Q = CRF-RNN(logits; W, μ | image)`. On a GPU (burn's cubecl backend, `cuda` feature)
+/// it runs on host copies as on the CPU: the lattice is CPU code.
+#[backend_extension(Flex, Cube: cfg(feature = "cuda"), Autodiff)]
 pub trait CrfRnnBackend: Backend {
     /// `logits` [B, L, H, W] (the network's scores; Q⁰ = softmax(logits)), `weights` [2, L, L] (smoothness and
     /// appearance kernel weights), `compatibility` [L, L], `image` [B, 3, H, W] with values 0–255 (not
@@ -53,8 +54,8 @@ enum HostValues {
 
 fn to_host<B: Backend>(tensor: FloatTensor<B>) -> Host<B> {
     let device = tensor.device();
-    // Invariant: the op is registered for Flex (and Autodiff over it) only, which reads back synchronously and
-    // stores floats; these expectations hold for every tensor it can be given.
+    // Invariant: the op is registered for Flex and cubecl (and Autodiff over them) only, which read back
+    // synchronously on native targets and store floats; these expectations hold for every tensor it can be given.
     let data = burn::tensor::try_read_sync(B::float_into_data(tensor))
         .expect("backend supports synchronous reads")
         .expect("tensor data can be read");
@@ -173,17 +174,26 @@ fn run_inference<B: Backend>(inputs: HostInputs<B>, config: &CrfRnnConfig) -> Fl
     }
 }
 
-impl CrfRnnBackend for Flex {
-    fn crf_rnn(
-        logits: FloatTensor<Self>,
-        weights: FloatTensor<Self>,
-        compatibility: FloatTensor<Self>,
-        image: FloatTensor<Self>,
-        config: CrfRnnConfig,
-    ) -> FloatTensor<Self> {
-        run_inference::<Self>(HostInputs::new(logits, weights, compatibility, image), &config)
-    }
+/// The operation on a backend whose tensors can be read to and written from the host: inference on host copies.
+macro_rules! crf_rnn_on_host {
+    ($backend:ty) => {
+        impl CrfRnnBackend for $backend {
+            fn crf_rnn(
+                logits: FloatTensor<Self>,
+                weights: FloatTensor<Self>,
+                compatibility: FloatTensor<Self>,
+                image: FloatTensor<Self>,
+                config: CrfRnnConfig,
+            ) -> FloatTensor<Self> {
+                run_inference::<Self>(HostInputs::new(logits, weights, compatibility, image), &config)
+            }
+        }
+    };
 }
+
+crf_rnn_on_host!(Flex);
+#[cfg(feature = "cuda")]
+crf_rnn_on_host!(burn::backend::Cube);
 
 /// The state kept for the backward pass: the trace and the parameter shapes.
 #[derive(Debug, Clone)]

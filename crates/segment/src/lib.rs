@@ -6,6 +6,7 @@
 pub mod crf_rnn;
 pub mod crf_rnn_host;
 pub mod data;
+pub mod device;
 pub mod import;
 pub mod model;
 pub mod nets;
@@ -13,6 +14,7 @@ pub mod train;
 
 pub use crf_rnn::{crf_rnn, CrfRnn, CrfRnnBackend};
 pub use crf_rnn_host::CrfRnnConfig;
+pub use device::ComputeDevice;
 pub use model::{ModelCard, SegmentationModel, SegmentationNet};
 pub use nets::{Architecture, InputNormalisation, Network};
 
@@ -31,6 +33,9 @@ pub enum SegmentError {
     /// Training or validation data that cannot be used.
     #[error("{0}")]
     Data(String),
+    /// A compute device that this build or this machine cannot use.
+    #[error("{0}")]
+    Device(String),
     /// A checkpoint that could not be parsed.
     #[error(transparent)]
     Checkpoint(#[from] import::torch_legacy::CheckpointError),

@@ -24,7 +24,7 @@ use crate::import::torch_legacy::read_legacy_checkpoint;
 use crate::model::{ModelCard, SegmentationModel, SegmentationNet, MIN_INPUT_SIZE};
 use crate::nets::head::SkipLevel;
 use crate::nets::{Architecture, Network};
-use crate::{CrfRnn, CrfRnnConfig, SegmentError};
+use crate::{ComputeDevice, CrfRnn, CrfRnnConfig, SegmentError};
 
 /// One training stage.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -104,6 +104,8 @@ pub struct TrainConfig {
     pub validate_every: usize,
     /// The CRF-RNN's kernels (initial weights; learned in CRF stages).
     pub crf: CrfRnnConfig,
+    /// Where training runs: `cpu`, `cuda` or `cuda:N` (a build with the `cuda` feature).
+    pub device: ComputeDevice,
 }
 
 impl Default for TrainConfig {
@@ -140,6 +142,7 @@ impl TrainConfig {
             checkpoint_every: 100,
             validate_every: 0,
             crf: training_crf(),
+            device: ComputeDevice::Cpu,
         }
     }
 
@@ -149,7 +152,8 @@ impl TrainConfig {
     /// `cpu-lite`: the shipped default model's recipe (light net from ImageNet weights, 320×240-scale crops, then
     /// CRF-RNN end to end). `cpu-tiny`: a few iterations for tests and smoke runs. `seed-gpu`: FCN-8s on VGG-16
     /// with the reference FCN/CRF-RNN solvers (batch 1, 500×500, unnormalised loss, momentum 0.99,
-    /// learning rates 1e-10 / 1e-12 / 1e-14 for 32s/16s/8s and 1e-13 for CRF-RNN, weight decay 5e-4).
+    /// learning rates 1e-10 / 1e-12 / 1e-14 for 32s/16s/8s and 1e-13 for CRF-RNN, weight decay 5e-4), on the first
+    /// CUDA GPU.
     pub fn preset(name: &str) -> Option<Self> {
         let base = TrainConfig::cpu_lite();
         match name {
@@ -200,6 +204,7 @@ impl TrainConfig {
                         stage("crf-rnn", SkipLevel::Fcn8s, 5, 1e-13, 100_000),
                     ],
                     checkpoint_every: 1000,
+                    device: ComputeDevice::Cuda(0),
                     ..base
                 })
             }
@@ -404,8 +409,8 @@ pub fn train(
         _ => None,
     };
     std::fs::create_dir_all(out).map_err(|e| SegmentError::Data(format!("{}: {e}", out.display())))?;
-    let device = Device::flex().autodiff();
-    let inference_device = Device::flex();
+    let inference_device = config.device.burn_device()?;
+    let device = inference_device.clone().autodiff();
     let classes = NUM_MATERIALS;
     let checkpoint = out.join("checkpoint.safetensors");
     let resume_path = out.join("resume.toml");

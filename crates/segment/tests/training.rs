@@ -137,6 +137,9 @@ fn label_folders_with_values_outside_the_materials_are_refused() {
 fn seed_stages_grow_fcn32s_into_fcn8s_and_add_the_crf_rnn() {
     let library = TextureLibrary::load(&TextureSearch::none());
     let mut config = TrainConfig::preset("seed-gpu").unwrap();
+    assert_eq!(config.device, matfusion_segment::ComputeDevice::Cuda(0));
+    // The seed's recipe on this machine's CPU (a GPU, when one is lent, runs the same stages).
+    config.device = matfusion_segment::ComputeDevice::Cpu;
     config.synthetic = Some(tiny_data(8006));
     config.validation = SyntheticData { presets: vec!["office".into()], frames_per_sequence: 1, ..tiny_data(8007) };
     config.crop = [48, 48];

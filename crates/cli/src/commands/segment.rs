@@ -8,7 +8,7 @@ use burn::tensor::Device;
 use matfusion_core::{ClassProbabilities, Material};
 use matfusion_io::npy::{write_npy, NpyArray, NpyData};
 use matfusion_pipeline::NetworkSegmenter;
-use matfusion_segment::SegmentationModel;
+use matfusion_segment::{ComputeDevice, SegmentationModel};
 
 /// Model options shared by `segment`, `classify`, `run`, `map` and `demo`.
 #[derive(clap::Args, Clone)]
@@ -26,6 +26,25 @@ pub struct ModelArgs {
     /// (1 = as trained); default: 2 for the keyframes of `run`, `map` and `demo`, 1 for `segment` and `classify`.
     #[arg(long, value_name = "N")]
     pub(crate) crf_subsample: Option<usize>,
+    /// Where the network runs: `cpu`, or `cuda` / `cuda:N` (an NVIDIA GPU; a build with `--features cuda`).
+    #[arg(long, default_value = "cpu")]
+    pub(crate) device: ComputeDevice,
+}
+
+/// A model loaded for `segment` and `classify`, on its device.
+pub(crate) struct LoadedModel {
+    model: SegmentationModel,
+    size: Option<[u32; 2]>,
+    crf_iterations: Option<usize>,
+    device: Device,
+}
+
+impl LoadedModel {
+    fn predict(&self, rgb: &matfusion_core::Image<u8>, path: &Path) -> Result<ClassProbabilities> {
+        self.model
+            .predict(rgb, self.size, self.crf_iterations, &self.device)
+            .with_context(|| format!("{}", path.display()))
+    }
 }
 
 impl ModelArgs {
@@ -48,34 +67,25 @@ impl ModelArgs {
         }
     }
 
-    fn load(&self) -> Result<(SegmentationModel, Option<[u32; 2]>)> {
+    fn load(&self) -> Result<LoadedModel> {
         let size = self.input_size()?;
-        let mut model = SegmentationModel::load(&self.model, &Device::flex())?;
+        let device = self.device.burn_device()?;
+        let mut model = SegmentationModel::load(&self.model, &device)?;
         if let Some(factor) = self.crf_subsample()? {
             model.net = model.net.with_crf_subsample(factor);
         }
-        Ok((model, size))
+        Ok(LoadedModel { model, size, crf_iterations: self.crf_iters, device })
     }
 
     /// The keyframe segmenter of `run`, `map` and `demo`.
     pub(crate) fn segmenter(&self) -> Result<NetworkSegmenter> {
-        let mut segmenter = NetworkSegmenter::load(&self.model)?;
+        let mut segmenter = NetworkSegmenter::load(&self.model, self.device.burn_device()?)?;
         if let Some(factor) = self.crf_subsample()? {
             segmenter = segmenter.with_crf_subsample(factor);
         }
         segmenter.input_size = self.input_size()?;
         segmenter.crf_iterations = self.crf_iters;
         Ok(segmenter)
-    }
-
-    fn predict(
-        &self,
-        model: &SegmentationModel,
-        size: Option<[u32; 2]>,
-        rgb: &matfusion_core::Image<u8>,
-        path: &Path,
-    ) -> Result<ClassProbabilities> {
-        model.predict(rgb, size, self.crf_iters, &Device::flex()).with_context(|| format!("{}", path.display()))
     }
 }
 
@@ -101,14 +111,14 @@ pub struct SegmentArgs {
 /// `--out` as it was.
 pub fn segment(args: &SegmentArgs) -> Result<()> {
     let stems = output_stems(&args.images, &args.out, args.probs)?;
-    let (model, size) = args.model.load()?;
+    let model = args.model.load()?;
     let created = !args.out.exists();
     std::fs::create_dir_all(&args.out)
         .with_context(|| format!("{}: cannot create the output folder", args.out.display()))?;
     let staging = args.out.join(format!(".matfusion-segment-{}.partial", std::process::id()));
     std::fs::create_dir(&staging)
         .with_context(|| format!("{}: cannot write into the output folder", args.out.display()))?;
-    let written = segment_into(args, &model, size, &stems, &staging).and_then(|lines| {
+    let written = segment_into(args, &model, &stems, &staging).and_then(|lines| {
         for entry in std::fs::read_dir(&staging)? {
             let name = entry?.file_name();
             let to = args.out.join(&name);
@@ -173,17 +183,11 @@ fn output_stems(images: &[PathBuf], out: &Path, probs: bool) -> Result<Vec<Strin
 }
 
 /// Segments every image into `dir` (outputs named by `stems`); returns the line to print for each.
-fn segment_into(
-    args: &SegmentArgs,
-    model: &SegmentationModel,
-    size: Option<[u32; 2]>,
-    stems: &[String],
-    dir: &Path,
-) -> Result<Vec<String>> {
+fn segment_into(args: &SegmentArgs, model: &LoadedModel, stems: &[String], dir: &Path) -> Result<Vec<String>> {
     let mut lines = Vec::with_capacity(stems.len());
     for (path, stem) in args.images.iter().zip(stems) {
         let rgb = matfusion_io::images::read_colour(path)?;
-        let probs = args.model.predict(model, size, &rgb, path)?;
+        let probs = model.predict(&rgb, path)?;
         let (labels, confidence) = probs.argmax();
         matfusion_io::labels::write_label_png(&dir.join(format!("{stem}.png")), &labels)?;
         let overlay = matfusion_core::material::label_overlay(&rgb, &labels, 0.55);
@@ -221,10 +225,10 @@ pub struct ClassifyArgs {
 
 /// Runs `classify`: argmax of the mean probability over the central quarter (half width × half height).
 pub fn classify(args: &ClassifyArgs) -> Result<()> {
-    let (model, size) = args.model.load()?;
+    let model = args.model.load()?;
     for path in &args.images {
         let rgb = matfusion_io::images::read_colour(path)?;
-        let probs = args.model.predict(&model, size, &rgb, path)?;
+        let probs = model.predict(&rgb, path)?;
         let (class, p) = central_class(&probs);
         let name = Material::from_label(class as u8).map_or(format!("class{class}"), |m| m.minc_name().to_string());
         println!("{}: {name} {p:.4}", path.display());

@@ -7,7 +7,7 @@ use std::sync::Arc;
 use anyhow::{Context, Result};
 use matfusion_segment::data::{load_label_folder, render_synthetic, PatchSet};
 use matfusion_segment::train::{train, TrainConfig, TrainingData};
-use matfusion_segment::ModelCard;
+use matfusion_segment::{ComputeDevice, ModelCard};
 use matfusion_synth::{TextureLibrary, TextureSearch};
 
 use super::progress_bar;
@@ -28,15 +28,24 @@ pub struct Args {
     /// What the model card says the model was trained on (default: described from the config).
     #[arg(long)]
     trained_on: Option<String>,
+    /// Where training runs (overrides the config's `device`): `cpu`, `cuda` or `cuda:N` (a build with
+    /// `--features cuda`).
+    #[arg(long)]
+    device: Option<ComputeDevice>,
 }
 
 /// Runs `train`.
 pub fn run(args: &Args) -> Result<()> {
-    let config = match &args.config {
+    let mut config = match &args.config {
         Some(path) => TrainConfig::from_toml_file(path)?,
         None => TrainConfig::preset(&args.preset)
             .with_context(|| format!("unknown preset {:?} (known: {:?})", args.preset, TrainConfig::PRESETS))?,
     };
+    if let Some(device) = args.device {
+        config.device = device;
+    }
+    // Before the training frames are rendered (minutes for the larger presets).
+    config.device.burn_device()?;
     let library = TextureLibrary::load(&TextureSearch::default());
     let mut images = Vec::new();
     if let Some(synthetic) = &config.synthetic {
