@@ -685,6 +685,9 @@ fn run_refuses_outputs_it_cannot_own_and_fails_when_no_frame_is_usable() {
     let data = tiny_room(dir.path(), "8205", "4");
     let data_s = data.to_str().unwrap();
     let run = |out: &Path| matfusion(&["run", data_s, "--out", out.to_str().unwrap(), "--segmenter", "none"]);
+    // A GPU asked for with no network to run it is refused before the dataset is read.
+    let gpu = matfusion(&["run", data_s, "--out", "/nonexistent/x", "--segmenter", "none", "--device", "cuda"]);
+    assert_one_line_error(&gpu, "--device cuda:0: `--segmenter none` runs no network");
     // An output that is a file, named in the error.
     let file = dir.path().join("out.txt");
     std::fs::write(&file, "x").unwrap();

@@ -89,7 +89,6 @@ enum Saved {
     F64(HostForward<f64>),
 }
 
-/// Forward on host memory; returns the output tensor and, when asked, the saved trace.
 /// The layer's inputs on the host, in either element type.
 struct HostInputs<B: Backend> {
     logits: Host<B>,
@@ -126,6 +125,7 @@ impl<B: Backend> HostInputs<B> {
         [convert(&self.weights), convert(&self.compatibility), convert(&self.image)]
     }
 
+    /// The parameters and the image as f32, the logits' element type otherwise.
     fn f32(&self) -> [Vec<f32>; 3] {
         let convert = |h: &Host<B>| match &h.values {
             HostValues::F32(v) => v.clone(),

@@ -67,6 +67,7 @@ pub fn run(args: &Args) -> Result<()> {
     }
     config.validate()?;
     anyhow::ensure!(args.keyframe_every > 0, "--keyframe-every must be at least 1");
+    args.model.check_device_used(args.semantics, "--semantics")?;
     check_output_folder(&args.out)?;
     let dataset = args.input.open()?;
     let poses: Trajectory = match &args.trajectory {

@@ -51,6 +51,7 @@ pub fn run(args: &Args) -> Result<()> {
         None => PipelineConfig::default(),
     };
     config.validate()?;
+    args.model.check_device_used(args.segmenter, "--segmenter")?;
     let dataset = args.input.open()?;
     let segmenter: Option<Box<dyn Segmenter>> = match args.segmenter {
         LabelSource::None => None,

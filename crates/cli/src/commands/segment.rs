@@ -10,6 +10,8 @@ use matfusion_io::npy::{write_npy, NpyArray, NpyData};
 use matfusion_pipeline::NetworkSegmenter;
 use matfusion_segment::{ComputeDevice, SegmentationModel};
 
+use super::LabelSource;
+
 /// Model options shared by `segment`, `classify`, `run`, `map` and `demo`.
 #[derive(clap::Args, Clone)]
 pub struct ModelArgs {
@@ -75,6 +77,16 @@ impl ModelArgs {
             model.net = model.net.with_crf_subsample(factor);
         }
         Ok(LoadedModel { model, size, crf_iterations: self.crf_iters, device })
+    }
+
+    /// Refuses a GPU asked for where `labels` (chosen by `flag`) runs no network: it would sit unused, and the
+    /// user most likely meant another label source.
+    pub(crate) fn check_device_used(&self, labels: LabelSource, flag: &str) -> Result<()> {
+        if labels != LabelSource::Network && self.device != ComputeDevice::Cpu {
+            let value = format!("{labels:?}").to_lowercase();
+            bail!("--device {}: `{flag} {value}` runs no network (the device is for `{flag} network`)", self.device);
+        }
+        Ok(())
     }
 
     /// The keyframe segmenter of `run`, `map` and `demo`.
