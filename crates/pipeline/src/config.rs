@@ -32,6 +32,8 @@ pub struct SegmentationConfig {
     /// (`keyframes_not_segmented`). 0 = every keyframe (default). For fast camera motion on small CPUs, where the
     /// tracker makes more keyframes per second than the network can label.
     pub min_interval_s: f64,
+    /// Threads of the segmentation worker's pool; 0 = [`background_threads`] (half the cores, at least one).
+    pub threads: usize,
 }
 
 /// How the map follows the pose graph.
@@ -41,11 +43,49 @@ pub struct MappingConfig {
     /// The map moves to corrected poses at most once per this many seconds, when no keyframe waits; the final
     /// poses are always applied at the end. 0 = after every burst of loop closures.
     pub correction_interval_s: f64,
+    /// Threads of the mapping worker's pool; 0 = [`background_threads`] (half the cores, at least one).
+    pub threads: usize,
 }
 
 impl Default for MappingConfig {
     fn default() -> Self {
-        MappingConfig { correction_interval_s: 1.0 }
+        MappingConfig { correction_interval_s: 1.0, threads: 0 }
+    }
+}
+
+/// The largest pool a worker may ask for (a typo such as 1000 would otherwise start a thousand threads).
+const MAX_STAGE_THREADS: usize = 256;
+
+/// The default pool size of the segmentation and mapping workers: half of the global pool's threads (the cores),
+/// at least one. The tracker, which every frame waits for, keeps the whole global pool. On two cores, pools of two
+/// threads for each worker (six workers on two cores) gave `matfusion run` on TUM fr1/rpy a higher real-time factor
+/// in 12 of 13 alternating pairs, by 10 % in the median (docs/measurements.md, 2026-12-21 20:32): idle workers
+/// spinning for work and three pools taking turns on each core cost more than the workers' parallel loops gain,
+/// and the tracker gets a smaller share of the cores.
+pub fn background_threads() -> usize {
+    (rayon::current_num_threads() / 2).max(1)
+}
+
+/// A worker's pool size from its `threads` setting (0 = [`background_threads`]).
+fn pool_size(threads: usize) -> usize {
+    if threads == 0 {
+        background_threads()
+    } else {
+        threads
+    }
+}
+
+impl SegmentationConfig {
+    /// The segmentation pool's size.
+    pub fn effective_threads(&self) -> usize {
+        pool_size(self.threads)
+    }
+}
+
+impl MappingConfig {
+    /// The mapping pool's size.
+    pub fn effective_threads(&self) -> usize {
+        pool_size(self.threads)
     }
 }
 
@@ -78,6 +118,13 @@ impl PipelineConfig {
         let correction = self.mapping.correction_interval_s;
         if !(correction.is_finite() && correction >= 0.0) {
             return Err(Error::Invalid(format!("pipeline config: mapping.correction_interval_s = {correction}")));
+        }
+        for (key, threads) in [("segmentation", self.segmentation.threads), ("mapping", self.mapping.threads)] {
+            if threads > MAX_STAGE_THREADS {
+                return Err(Error::Invalid(format!(
+                    "pipeline config: {key}.threads = {threads} (0 = automatic, at most {MAX_STAGE_THREADS})"
+                )));
+            }
         }
         self.slam.validate().map_err(|e| Error::Invalid(format!("pipeline config: slam: {e}")))?;
         self.map.validate()

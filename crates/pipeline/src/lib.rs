@@ -13,10 +13,10 @@ pub mod rerun_log;
 pub mod run;
 pub mod segmenter;
 
-pub use config::{MappingConfig, PipelineConfig, QueueConfig, SegmentationConfig};
+pub use config::{background_threads, MappingConfig, PipelineConfig, QueueConfig, SegmentationConfig};
 pub use output::write_run;
 pub use report::write_run_report;
 #[cfg(feature = "rerun")]
 pub use rerun_log::write_rerun;
-pub use run::{run, Progress, RunResult, RunSummary, Schedule, StageTimes};
+pub use run::{run, Progress, RunResult, RunSummary, Schedule, StageThreads, StageTimes};
 pub use segmenter::{NetworkSegmenter, Segmenter, SimulatedSegmenter};

@@ -250,9 +250,11 @@ td,th{{border:1px solid #ccc;padding:3px 8px;text-align:right}} th{{background:#
         html,
         "<h2>Stage timings</h2><table><tr><th>stage</th><th>ms</th></tr><tr><td>read (mean per frame)</td><td>{:.1}</td></tr>\
          <tr><td>tracking (median per frame)</td><td>{:.1}</td></tr><tr><td>tracking (mean per frame)</td><td>{:.1}</td></tr>\
-         <tr><td>segmentation (mean per keyframe)</td><td>{:.1}</td></tr><tr><td>mapping (mean per frame)</td><td>{:.1}</td></tr>\
-         <tr><td>re-integration after loop closures (total)</td><td>{:.1}</td></tr></table>",
-        st.read_ms_mean, st.tracking_ms_median, st.tracking_ms_mean, st.segmentation_ms_mean, st.mapping_ms_mean, st.reintegration_ms_total
+         <tr><td>segmentation (mean per keyframe)</td><td>{:.1}</td></tr><tr><td>mapping (mean per keyframe)</td><td>{:.1}</td></tr>\
+         <tr><td>re-integration after loop closures (total)</td><td>{:.1}</td></tr></table>\
+         <p>Threads: tracking {}, segmentation {}, mapping {}.</p>",
+        st.read_ms_mean, st.tracking_ms_median, st.tracking_ms_mean, st.segmentation_ms_mean, st.mapping_ms_mean, st.reintegration_ms_total,
+        s.threads.tracking, s.threads.segmentation, s.threads.mapping
     );
     if let Some(confusion) = &input.confusion {
         let sc = confusion.scores();

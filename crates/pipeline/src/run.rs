@@ -1,7 +1,8 @@
 //! The run loop: a reader thread, the tracker on the calling thread, a segmentation worker and a mapping worker,
 //! joined by bounded channels. Frames travel forward once; loop closures send corrected keyframe poses to the
 //! mapper, which re-integrates the keyframes that moved. The segmentation and mapping workers each run their
-//! parallel loops in a rayon pool of their own (see `in_own_pool`); the tracker uses the global one.
+//! parallel loops in a rayon pool of their own (see `in_own_pool`; by default half the cores each); the tracker
+//! uses the global one.
 
 use std::collections::HashMap;
 use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
@@ -61,6 +62,17 @@ pub struct StageTimes {
     pub reintegration_ms_total: f64,
 }
 
+/// Threads of each stage's rayon pool.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize)]
+pub struct StageThreads {
+    /// The tracker (the global pool).
+    pub tracking: usize,
+    /// The segmentation worker.
+    pub segmentation: usize,
+    /// The mapping worker.
+    pub mapping: usize,
+}
+
 /// What `summary.json` holds.
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct RunSummary {
@@ -94,6 +106,8 @@ pub struct RunSummary {
     pub realtime_factor: f64,
     /// Per-stage times.
     pub stages: StageTimes,
+    /// Per-stage pool sizes.
+    pub threads: StageThreads,
     /// Peak resident memory of the process, MB (Linux `VmHWM`; 0 where unknown).
     pub peak_memory_mb: f64,
     /// ATE RMSE against the dataset's ground truth, metres.
@@ -187,13 +201,16 @@ pub fn run(
         scope.spawn(move || read_frames(dataset, frames, schedule, t0, start, stop, frame_tx, dropped));
         let segment_map_tx = map_tx.clone();
         let not_segmented = &not_segmented;
+        let segment_threads = config.segmentation.effective_threads();
         scope.spawn(move || {
-            in_own_pool("segment", || {
+            in_own_pool("segment", segment_threads, || {
                 segment_keyframes(segmenter, min_interval_s, not_segmented, job_rx, segment_map_tx, prediction_tx)
             })
         });
         let correction_interval_s = config.mapping.correction_interval_s;
-        let mapper = scope.spawn(move || in_own_pool("map", || map_keyframes(map, map_rx, correction_interval_s)));
+        let map_threads = config.mapping.effective_threads();
+        let mapper =
+            scope.spawn(move || in_own_pool("map", map_threads, || map_keyframes(map, map_rx, correction_interval_s)));
 
         'frames: for (index, frame, read_s) in frame_rx {
             // Dropped frames never reach this loop, so every index up to this one has been handled.
@@ -301,6 +318,11 @@ pub fn run(
             segmentation_ms_mean: mean_ms(&segmentation_seconds),
             mapping_ms_mean: mean_ms(&mapper_outcome.mapping_seconds),
             reintegration_ms_total: mapper_outcome.reintegration_seconds * 1e3,
+        },
+        threads: StageThreads {
+            tracking: rayon::current_num_threads(),
+            segmentation: config.segmentation.effective_threads(),
+            mapping: config.mapping.effective_threads(),
         },
         peak_memory_mb: peak_memory_mb(),
         ate_rmse_m,
@@ -472,14 +494,14 @@ fn map_keyframes(
     Ok(MapperOutcome { map, labelled, reintegrated, mapping_seconds, reintegration_seconds })
 }
 
-/// Runs a stage in a rayon pool of its own, so that its parallel loops queue behind its own work only: in the
-/// shared global pool the tracker's short loops waited behind a segmentation's long ones (tracking took 57 ms per
-/// frame during a run, 17 ms alone). The OS shares the cores between the pools. Falls back to the global pool if
-/// a pool cannot be made.
-fn in_own_pool<R: Send>(stage: &str, f: impl FnOnce() -> R + Send) -> R {
+/// Runs a stage in a rayon pool of its own with `threads` threads, so that its parallel loops queue behind its own
+/// work only: in the shared global pool the tracker's short loops waited behind a segmentation's long ones
+/// (tracking took 57 ms per frame during a run, 17 ms alone). The OS shares the cores between the pools. Falls back
+/// to the global pool if a pool cannot be made.
+fn in_own_pool<R: Send>(stage: &str, threads: usize, f: impl FnOnce() -> R + Send) -> R {
     let stage = stage.to_string();
     let pool = rayon::ThreadPoolBuilder::new()
-        .num_threads(rayon::current_num_threads())
+        .num_threads(threads.max(1))
         .thread_name(move |i| format!("{stage}-{i}"))
         .build();
     match pool {

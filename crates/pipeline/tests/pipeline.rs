@@ -3,7 +3,7 @@
 use std::sync::atomic::{AtomicBool, Ordering};
 
 use matfusion_io::{open_dataset, DatasetConfig};
-use matfusion_pipeline::{run, write_run, PipelineConfig, Schedule, SimulatedSegmenter};
+use matfusion_pipeline::{background_threads, run, write_run, PipelineConfig, Schedule, Segmenter, SimulatedSegmenter};
 use matfusion_synth::{write_tum_folder, Preset, Sequence, SynthConfig, TextureLibrary, TextureSearch};
 
 fn synthetic_folder(dir: &std::path::Path, frames: usize) -> std::path::PathBuf {
@@ -117,6 +117,55 @@ fn a_segmentation_interval_labels_fewer_keyframes_and_counts_the_rest() {
     assert_eq!(result.keyframes.iter().filter(|k| k.prediction.is_some()).count(), 1);
     config.segmentation.min_interval_s = f64::NAN;
     assert!(config.validate().is_err());
+}
+
+/// The simulated segmenter, noting the size of the rayon pool it is called in.
+struct PoolNoting {
+    inner: SimulatedSegmenter,
+    pool_sizes: std::sync::Arc<std::sync::Mutex<Vec<usize>>>,
+}
+
+impl Segmenter for PoolNoting {
+    fn name(&self) -> String {
+        self.inner.name()
+    }
+
+    fn segment(
+        &mut self,
+        frame: &matfusion_core::RgbdFrame,
+    ) -> matfusion_core::Result<matfusion_core::ClassProbabilities> {
+        self.pool_sizes.lock().unwrap().push(rayon::current_num_threads());
+        self.inner.segment(frame)
+    }
+}
+
+#[test]
+fn the_segmentation_worker_runs_in_a_pool_of_the_configured_size() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = synthetic_folder(dir.path(), 20);
+    let dataset = open_dataset(&data, &DatasetConfig::default()).unwrap();
+    let stop = AtomicBool::new(false);
+    for threads in [0, 3] {
+        let mut config = config();
+        config.segmentation.threads = threads;
+        let pool_sizes = std::sync::Arc::default();
+        let segmenter =
+            PoolNoting { inner: SimulatedSegmenter::default(), pool_sizes: std::sync::Arc::clone(&pool_sizes) };
+        let result =
+            run(dataset.as_ref(), 20, &config, Some(Box::new(segmenter)), Schedule::Offline, &stop, |_| {}).unwrap();
+        let expected = if threads == 0 { background_threads() } else { threads };
+        let seen = pool_sizes.lock().unwrap().clone();
+        assert!(!seen.is_empty() && seen.iter().all(|&n| n == expected), "threads {threads}: {seen:?}");
+        let t = result.summary.threads;
+        assert_eq!(
+            (t.segmentation, t.mapping, t.tracking),
+            (expected, background_threads(), rayon::current_num_threads())
+        );
+    }
+    let mut config = config();
+    config.mapping.threads = 100_000;
+    let error = config.validate().unwrap_err().to_string();
+    assert!(error.contains("mapping.threads = 100000"), "{error}");
 }
 
 #[test]

@@ -117,6 +117,8 @@ pub fn run(args: &Args) -> Result<()> {
     println!("tracking_ms_median: {:.2}", s.stages.tracking_ms_median);
     println!("segmentation_ms_mean: {:.2}", s.stages.segmentation_ms_mean);
     println!("mapping_ms_mean: {:.2}", s.stages.mapping_ms_mean);
+    let t = s.threads;
+    println!("threads: tracking {} segmentation {} mapping {}", t.tracking, t.segmentation, t.mapping);
     println!("peak_memory_mb: {:.0}", s.peak_memory_mb);
     if let Some(ate) = s.ate_rmse_m {
         println!("ate_rmse_m: {ate:.4}");
