@@ -2,7 +2,7 @@
 //! joined by bounded channels. Frames travel forward once; loop closures send corrected keyframe poses to the
 //! mapper, which re-integrates the keyframes that moved. The segmentation and mapping workers each run their
 //! parallel loops in a rayon pool of their own (see `in_own_pool`; by default half the cores each); the tracker
-//! uses the global one.
+//! runs on a worker of the global one.
 
 use std::collections::HashMap;
 use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
@@ -167,7 +167,7 @@ pub fn run(
     segmenter: Option<Box<dyn Segmenter>>,
     schedule: Schedule,
     stop: &AtomicBool,
-    mut progress: impl FnMut(Progress),
+    mut progress: impl FnMut(Progress) + Send,
 ) -> Result<RunResult> {
     config.validate()?;
     let frames = frames.min(dataset.len());
@@ -212,53 +212,59 @@ pub fn run(
         let mapper =
             scope.spawn(move || in_own_pool("map", map_threads, || map_keyframes(map, map_rx, correction_interval_s)));
 
-        'frames: for (index, frame, read_s) in frame_rx {
-            // Dropped frames never reach this loop, so every index up to this one has been handled.
-            handled = index + 1;
-            read_seconds.push(read_s);
-            let frame = match frame {
-                Ok(frame) => frame,
-                Err(e) => {
-                    unreadable.push((index, e.to_string()));
-                    continue;
+        // The tracker on a worker of the global pool, as `matfusion_slam::run_sequence` runs it.
+        rayon::scope(|_| {
+            'frames: for (index, frame, read_s) in frame_rx {
+                // Dropped frames never reach this loop, so every index up to this one has been handled.
+                handled = index + 1;
+                read_seconds.push(read_s);
+                let frame = match frame {
+                    Ok(frame) => frame,
+                    Err(e) => {
+                        unreadable.push((index, e.to_string()));
+                        continue;
+                    }
+                };
+                last_timestamp = frame.timestamp;
+                let timestamp = frame.timestamp;
+                let outcome = match slam.track(frame) {
+                    Ok(outcome) => outcome,
+                    Err(e) => {
+                        unreadable.push((index, e.to_string()));
+                        continue;
+                    }
+                };
+                tracking_seconds.push(outcome.seconds);
+                // Every keyframe made at this frame: usually the frame itself, sometimes also the frame before it
+                // (promoted when this one could not be tracked against the reference).
+                for kf in &slam.keyframes()[keyframes.len()..] {
+                    let job = KeyframeJob {
+                        id: kf.id,
+                        frame: kf.frame.clone(),
+                        world_from_camera: slam.keyframe_pose(kf.id),
+                    };
+                    keyframe_slot.insert(kf.id, keyframes.len());
+                    keyframes.push(KeyframeRecord {
+                        index: kf.frame.index,
+                        timestamp: kf.frame.timestamp,
+                        prediction: None,
+                    });
+                    // Blocking: keyframes are never dropped (real-time mode drops incoming frames instead).
+                    if job_tx.send(job).is_err() {
+                        break 'frames;
+                    }
                 }
-            };
-            last_timestamp = frame.timestamp;
-            let timestamp = frame.timestamp;
-            let outcome = match slam.track(frame) {
-                Ok(outcome) => outcome,
-                Err(e) => {
-                    unreadable.push((index, e.to_string()));
-                    continue;
+                if outcome.loop_closures > 0 && map_tx.send(MapperMessage::Corrections(all_poses(&slam))).is_err() {
+                    break;
                 }
-            };
-            tracking_seconds.push(outcome.seconds);
-            // Every keyframe made at this frame: usually the frame itself, sometimes also the frame before it
-            // (promoted when this one could not be tracked against the reference).
-            for kf in &slam.keyframes()[keyframes.len()..] {
-                let job =
-                    KeyframeJob { id: kf.id, frame: kf.frame.clone(), world_from_camera: slam.keyframe_pose(kf.id) };
-                keyframe_slot.insert(kf.id, keyframes.len());
-                keyframes.push(KeyframeRecord {
-                    index: kf.frame.index,
-                    timestamp: kf.frame.timestamp,
-                    prediction: None,
+                let sequence = (timestamp - t0).max(1e-3);
+                progress(Progress {
+                    frames: handled,
+                    total: frames,
+                    realtime_factor: start.elapsed().as_secs_f64() / sequence,
                 });
-                // Blocking: keyframes are never dropped (real-time mode drops incoming frames instead).
-                if job_tx.send(job).is_err() {
-                    break 'frames;
-                }
             }
-            if outcome.loop_closures > 0 && map_tx.send(MapperMessage::Corrections(all_poses(&slam))).is_err() {
-                break;
-            }
-            let sequence = (timestamp - t0).max(1e-3);
-            progress(Progress {
-                frames: handled,
-                total: frames,
-                realtime_factor: start.elapsed().as_secs_f64() / sequence,
-            });
-        }
+        });
         drop(job_tx);
         slam.finish().map_err(slam_error)?;
         let _ = map_tx.send(MapperMessage::Corrections(all_poses(&slam)));

@@ -55,7 +55,7 @@ pub fn run_sequence<E: std::fmt::Display + Send>(
     slam: &mut Slam,
     len: usize,
     read: impl Fn(usize) -> Result<RgbdFrame, E> + Sync,
-    mut on_frame: impl FnMut(&FrameOutcome),
+    mut on_frame: impl FnMut(&FrameOutcome) + Send,
 ) -> Result<RunReport, SlamError> {
     let start = Instant::now();
     let mut frame_seconds = Vec::with_capacity(len);
@@ -70,19 +70,24 @@ pub fn run_sequence<E: std::fmt::Display + Send>(
                 }
             }
         });
-        for (index, frame) in receiver {
-            let outcome = match frame.map(|frame| slam.track(frame)) {
-                Ok(Ok(outcome)) => outcome,
-                Err(message) | Ok(Err(SlamError::Frame { reason: message, .. })) => {
-                    unreadable.push((index, message));
-                    continue;
-                }
-                Ok(Err(e)) => return Err(e),
-            };
-            frame_seconds.push(outcome.seconds);
-            on_frame(&outcome);
-        }
-        Ok(())
+        // On a worker of the global pool (`rayon::scope` from outside the pool runs its body there): the tracker's
+        // parallel loops then start on the thread that asks for them, instead of each being handed to the pool
+        // while the asking thread sleeps until it is woken again.
+        rayon::scope(|_| {
+            for (index, frame) in receiver {
+                let outcome = match frame.map(|frame| slam.track(frame)) {
+                    Ok(Ok(outcome)) => outcome,
+                    Err(message) | Ok(Err(SlamError::Frame { reason: message, .. })) => {
+                        unreadable.push((index, message));
+                        continue;
+                    }
+                    Ok(Err(e)) => return Err(e),
+                };
+                frame_seconds.push(outcome.seconds);
+                on_frame(&outcome);
+            }
+            Ok(())
+        })
     })?;
     slam.finish()?;
     let trajectory = slam.trajectory();
