@@ -195,22 +195,25 @@ pub fn run(
     let (job_tx, job_rx) = sync_channel::<KeyframeJob>(config.queues.keyframes);
     let (map_tx, map_rx) = sync_channel::<MapperMessage>(config.queues.keyframes);
     let (prediction_tx, prediction_rx) = std::sync::mpsc::channel::<Prediction>();
+    let threads = StageThreads {
+        tracking: rayon::current_num_threads(),
+        segmentation: config.segmentation.effective_threads(),
+        mapping: config.mapping.effective_threads(),
+    };
 
     let mapper_outcome = std::thread::scope(|scope| -> Result<MapperOutcome> {
         let dropped = &dropped;
         scope.spawn(move || read_frames(dataset, frames, schedule, t0, start, stop, frame_tx, dropped));
         let segment_map_tx = map_tx.clone();
         let not_segmented = &not_segmented;
-        let segment_threads = config.segmentation.effective_threads();
         scope.spawn(move || {
-            in_own_pool("segment", segment_threads, || {
+            in_own_pool("segment", threads.segmentation, || {
                 segment_keyframes(segmenter, min_interval_s, not_segmented, job_rx, segment_map_tx, prediction_tx)
             })
         });
         let correction_interval_s = config.mapping.correction_interval_s;
-        let map_threads = config.mapping.effective_threads();
-        let mapper =
-            scope.spawn(move || in_own_pool("map", map_threads, || map_keyframes(map, map_rx, correction_interval_s)));
+        let mapper = scope
+            .spawn(move || in_own_pool("map", threads.mapping, || map_keyframes(map, map_rx, correction_interval_s)));
 
         // The tracker on a worker of the global pool, as `matfusion_slam::run_sequence` runs it.
         rayon::scope(|_| {
@@ -325,11 +328,7 @@ pub fn run(
             mapping_ms_mean: mean_ms(&mapper_outcome.mapping_seconds),
             reintegration_ms_total: mapper_outcome.reintegration_seconds * 1e3,
         },
-        threads: StageThreads {
-            tracking: rayon::current_num_threads(),
-            segmentation: config.segmentation.effective_threads(),
-            mapping: config.mapping.effective_threads(),
-        },
+        threads,
         peak_memory_mb: peak_memory_mb(),
         ate_rmse_m,
         segmenter: segmenter_name,
