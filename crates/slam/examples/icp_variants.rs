@@ -9,27 +9,30 @@ use matfusion_slam::keyframe::lift_features;
 use matfusion_slam::matching::{match_mutual, MatchConfig};
 use matfusion_slam::pyramid::{intensity_of, FramePyramid, PyramidConfig};
 use matfusion_slam::ransac::{ransac_rigid, RansacConfig};
-fn main() {
+use std::error::Error;
+
+fn main() -> Result<(), Box<dyn Error>> {
     let args: Vec<String> = std::env::args().collect();
     let dir = args.get(1).map(String::as_str).unwrap_or("../shared/data/tum_fr1_rpy_head");
-    let gap: usize = args.get(2).map(|s| s.parse().unwrap()).unwrap_or(1);
-    let ds = matfusion_io::open_dataset(std::path::Path::new(dir), &Default::default()).unwrap();
+    let gap: usize = args.get(2).map(|s| s.parse()).transpose()?.unwrap_or(1);
+    let ds = matfusion_io::open_dataset(std::path::Path::new(dir), &Default::default())?;
     let map = matfusion_core::frame::UndistortMap::new(&ds.header().camera);
     let cam = ds.header().camera.undistorted();
     let pc = PyramidConfig::default();
     let orb = OrbExtractor::new(&OrbConfig::default());
-    let load = |i: usize| {
-        let f = ds.frame(i).unwrap();
+    let load = |i: usize| -> Result<_, Box<dyn Error>> {
+        let f = ds.frame(i)?;
+        let truth = f.ground_truth.ok_or_else(|| format!("{dir}: frame {i} has no ground truth"))?;
         let f = matfusion_core::RgbdFrame {
             colour: map.remap_colour(&f.colour),
             depth: matfusion_core::DepthImage { raw: map.remap_depth(&f.depth.raw), scale: f.depth.scale },
             camera: cam,
             ..f
         };
-        let feats = orb.extract(&grey_of(&intensity_of(&f.colour)), f.colour.width(), f.colour.height()).unwrap();
+        let feats = orb.extract(&grey_of(&intensity_of(&f.colour)), f.colour.width(), f.colour.height())?;
         let pts = lift_features(&feats, &f, &cam, &pc);
         let pyr = FramePyramid::new(&f, &pc);
-        (f, feats, pts, pyr)
+        Ok((truth, feats, pts, pyr))
     };
     let err = |a: &Pose, b: &Pose| {
         let e = a.inverse() * b;
@@ -46,11 +49,11 @@ fn main() {
     ];
     let mut sums = vec![(0.0, 0.0); 2 + 2 * variants.len()];
     let mut n = 0;
-    let mut prev = load(0);
+    let mut prev = load(0)?;
     let mut i = gap;
     while i < ds.len() {
-        let cur = load(i);
-        let gt = prev.0.ground_truth.unwrap().inverse() * cur.0.ground_truth.unwrap(); // prev_from_cur
+        let cur = load(i)?;
+        let gt = prev.0.inverse() * cur.0; // prev_from_cur
         let m = match_mutual(&prev.1, &cur.1, &MatchConfig::default());
         let (s, t): (Vec<_>, Vec<_>) = m.iter().filter_map(|m| Some((cur.2[m.train]?, prev.2[m.query]?))).unzip();
         let fit = ransac_rigid(&s, &t, &RansacConfig::default());
@@ -75,4 +78,5 @@ fn main() {
     for (name, (t, r)) in names.iter().zip(&sums) {
         println!("{name:28} rms {:.2} mm {:.3} deg", (t / n as f64).sqrt(), (r / n as f64).sqrt());
     }
+    Ok(())
 }

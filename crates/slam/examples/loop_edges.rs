@@ -3,50 +3,60 @@
 //! graph (odometry: edges between consecutive keyframes) with its measurement error against ground truth, the relative error after optimisation and the range of
 //! its information's eigenvalues. Run: `cargo run --release -p matfusion-slam --example loop_edges [SEED [office]]`.
 use matfusion_core::se3::rotation_angle;
-use matfusion_core::{RgbdFrame, StampedPose, Trajectory};
+use matfusion_core::{Pose, RgbdFrame, StampedPose, Trajectory};
 use matfusion_eval::absolute_trajectory_error;
 use matfusion_slam::{run_sequence, Slam, SlamConfig};
 use matfusion_synth::{PathKind, Preset, Sequence, SynthConfig, TextureLibrary, TextureSearch};
+use std::error::Error;
 
-fn ate_mm(pairs: &[(StampedPose, StampedPose)]) -> f64 {
+fn ate_mm(pairs: &[(StampedPose, StampedPose)]) -> Result<f64, Box<dyn Error>> {
     let estimate = Trajectory::new(pairs.iter().map(|p| p.0).collect());
     let truth = Trajectory::new(pairs.iter().map(|p| p.1).collect());
-    absolute_trajectory_error(&truth, &estimate, 0.02, false).unwrap().translation.rmse * 1e3
+    Ok(absolute_trajectory_error(&truth, &estimate, 0.02, false)?.translation.rmse * 1e3)
 }
 
-fn main() {
-    let seed: u64 = std::env::args().nth(1).map(|s| s.parse().unwrap()).unwrap_or(31);
+fn main() -> Result<(), Box<dyn Error>> {
+    let seed: u64 = std::env::args().nth(1).map(|s| s.parse()).transpose()?.unwrap_or(31);
     let preset = if std::env::args().nth(2).as_deref() == Some("office") { Preset::Office } else { Preset::Corridor };
     let library = TextureLibrary::load(&TextureSearch::default());
     let mut config = SynthConfig { preset, seed, frames: 600, ..Default::default() };
     config.path.kind = PathKind::Loop;
-    let sequence = Sequence::new(&config, &library).unwrap();
-    let rendered: Vec<RgbdFrame> = (0..600).map(|i| sequence.rgbd_frame(i).unwrap()).collect();
-    let truth_at = |t: f64| rendered.iter().find(|f| f.timestamp == t).unwrap().ground_truth.unwrap();
+    let sequence = Sequence::new(&config, &library)?;
+    let rendered: Vec<RgbdFrame> = (0..600).map(|i| sequence.rgbd_frame(i)).collect::<Result<_, _>>()?;
+    let ground_truth: Vec<Pose> = rendered
+        .iter()
+        .enumerate()
+        .map(|(i, f)| f.ground_truth.ok_or_else(|| format!("synthetic frame {i} has no ground truth")))
+        .collect::<Result<_, _>>()?;
+    // Keyframes are found by their timestamp (they keep the frame, not its index).
+    let truth_at = |t: f64| -> Result<Pose, String> {
+        let i = rendered.iter().position(|f| f.timestamp == t).ok_or(format!("no frame at {t}"))?;
+        Ok(ground_truth[i])
+    };
     let mut last = None;
     for loops in [false, true] {
         let mut slam_config = SlamConfig::default();
         slam_config.loops.enabled = loops;
-        let mut slam = Slam::new(slam_config, *sequence.camera()).unwrap();
-        let report = run_sequence(&mut slam, 600, |i| Ok::<_, String>(rendered[i].clone()), |_| {}).unwrap();
+        let mut slam = Slam::new(slam_config, *sequence.camera())?;
+        let report = run_sequence(&mut slam, 600, |i| Ok::<_, String>(rendered[i].clone()), |_| {})?;
         let stamped = |timestamp, world_from_camera| StampedPose { timestamp, world_from_camera };
-        let all: Vec<_> = report.trajectory.iter().map(|&(_, t, p)| (stamped(t, p), stamped(t, truth_at(t)))).collect();
+        let all: Vec<_> =
+            report.trajectory.iter().map(|&(i, t, p)| (stamped(t, p), stamped(t, ground_truth[i]))).collect();
         let keyframes: Vec<_> = slam
             .keyframes()
             .iter()
             .map(|k| {
-                (
-                    stamped(k.frame.timestamp, slam.keyframe_pose(k.id)),
-                    stamped(k.frame.timestamp, truth_at(k.frame.timestamp)),
-                )
+                let t = k.frame.timestamp;
+                Ok((stamped(t, slam.keyframe_pose(k.id)), stamped(t, truth_at(t)?)))
             })
-            .collect();
-        println!("loops {loops}: ATE all frames {:.2} mm, keyframes {:.2} mm", ate_mm(&all), ate_mm(&keyframes));
+            .collect::<Result<_, String>>()?;
+        println!("loops {loops}: ATE all frames {:.2} mm, keyframes {:.2} mm", ate_mm(&all)?, ate_mm(&keyframes)?);
         last = Some(slam);
     }
-    let slam = last.unwrap();
+    let slam = last.ok_or("no run")?;
     let (keyframes, graph) = (slam.keyframes(), slam.pose_graph());
-    let truth = |k: usize| keyframes[k].frame.ground_truth.unwrap();
+    let keyframe_truth: Vec<Pose> = keyframes.iter().map(|k| truth_at(k.frame.timestamp)).collect::<Result<_, _>>()?;
+    let truth = |k: usize| keyframe_truth[k];
     let mut odometry = Vec::new();
     // Squared Mahalanobis distance of each edge at the true poses (6 on average for a well-weighted edge).
     let chi2 = |e: &matfusion_slam::Edge| {
@@ -94,4 +104,5 @@ fn main() {
     }
     let rms = (odometry.iter().sum::<f64>() / odometry.len().max(1) as f64).sqrt();
     println!("odometry edges: {}, measurement error rms {:.2} mm", odometry.len(), rms * 1e3);
+    Ok(())
 }
