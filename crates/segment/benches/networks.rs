@@ -1,21 +1,25 @@
 //! Inference time of every network at 224², 320×240 and 500² on this CPU, with and without the CRF-RNN layer
 //! (T = 5), side by side with ONNX Runtime on the same FCN-8s graph (`../shared/bench/ort_fcn_bench.py`, random
 //! weights, run in the same process tree right after ours); and the shipped default model's scores on synthetic
-//! frames it never saw (FCN alone, CRF-RNN 5 and 10 iterations).
+//! frames it never saw (FCN alone, CRF-RNN 5 and 10 iterations); and, on request, the training throughput of each
+//! of the seed's stages on this CPU.
 //!
 //! Run: `cargo bench -p matfusion-segment --bench networks` (prints `key: value` lines). Environment:
-//! `NET_BENCH=speed,accuracy` (parts), `NET_BENCH_NETS=lite,fcn8s-slim,fcn8s,…`, `NET_BENCH_REPEATS` (3),
-//! `ORT_PYTHON` (a Python with onnx + onnxruntime; `$BENCH_VENV/venv/bin/python` by default; `none` skips it).
+//! `NET_BENCH=speed,accuracy,training` (parts; `training` only when named), `NET_BENCH_NETS=lite,fcn8s-slim,fcn8s,…`,
+//! `NET_BENCH_REPEATS` (3), `NET_BENCH_TRAIN_ITERATIONS` (4 per stage), `ORT_PYTHON` (a Python with onnx +
+//! onnxruntime; `$BENCH_VENV/venv/bin/python` by default; `none` skips it).
 
 use std::path::PathBuf;
 use std::process::Command;
 use std::time::Instant;
 
 use burn::tensor::{Device, Distribution, Tensor, TensorData};
-use matfusion_segment::data::{render_synthetic, SyntheticData};
-use matfusion_segment::train::evaluate;
-use matfusion_segment::{Architecture, CrfRnn, CrfRnnConfig, Network, SegmentationModel};
-use matfusion_synth::{TextureLibrary, TextureSearch};
+use matfusion_segment::data::{render_synthetic, PatchData, PatchSet, SyntheticData};
+use matfusion_segment::nets::head::SkipLevel;
+use matfusion_segment::train::{evaluate, train, Stage, TrainConfig, TrainingData};
+use matfusion_segment::{Architecture, CrfRnn, CrfRnnConfig, ModelCard, Network, SegmentationModel};
+use matfusion_synth::patches::{write_patches, PatchConfig};
+use matfusion_synth::{Preset, Sequence, SynthConfig, TextureLibrary, TextureSearch};
 
 fn median(mut v: Vec<f64>) -> f64 {
     v.sort_by(f64::total_cmp);
@@ -151,6 +155,106 @@ fn accuracy() {
     }
 }
 
+/// The seed's training stages for `architecture`: patch fine-tuning, then (VGG-16) FCN-32s → 16s → 8s or (the
+/// light net) its FCN, then CRF-RNN end to end with T = 5; `iterations` SGD steps each.
+fn training_stages(architecture: Architecture, iterations: usize) -> Vec<Stage> {
+    let stage = |name: &str, level, crf_iterations, patches| Stage {
+        name: name.into(),
+        level,
+        crf_iterations,
+        iterations,
+        learning_rate: 1e-3,
+        patches,
+        ..Stage::default()
+    };
+    let mut stages = match architecture {
+        Architecture::Lite => vec![stage("patches", None, 0, true), stage("fcn", None, 0, false)],
+        // The patch classifier is the 32s net (VGG-16 with fc6/fc7 as convolutions), grown from there.
+        _ => vec![
+            stage("patches", Some(SkipLevel::Fcn32s), 0, true),
+            stage("fcn32s", Some(SkipLevel::Fcn32s), 0, false),
+            stage("fcn16s", Some(SkipLevel::Fcn16s), 0, false),
+            stage("fcn8s", Some(SkipLevel::Fcn8s), 0, false),
+        ],
+    };
+    let last_level = stages.last().and_then(|s| s.level);
+    stages.push(stage("crf-rnn", last_level, 5, false));
+    stages
+}
+
+/// Training images per second of every stage of [`training_stages`], at the CPU presets' 224² crops (batch 8 for the
+/// light net as `cpu-lite`; batch 1 for VGG-16, as the seed trains it) on a few synthetic frames and patches. Each
+/// stage's first step is left out of its figure (the first use of every layer's buffers), and so is the validation
+/// at its end.
+fn training() {
+    let iterations: usize =
+        std::env::var("NET_BENCH_TRAIN_ITERATIONS").ok().and_then(|v| v.parse().ok()).unwrap_or(4).max(2);
+    let library = TextureLibrary::load(&TextureSearch::default());
+    let dir = tempfile::tempdir().expect("a temporary folder");
+    let synth =
+        SynthConfig { preset: Preset::Office, seed: 8030, frames: 60, width: 320, height: 240, ..Default::default() };
+    let sequence = Sequence::new(&synth, &library).expect("the office renders");
+    let patch_root = dir.path().join("patches");
+    let patch_config = PatchConfig { patches: 200, ..Default::default() };
+    write_patches(&[sequence], &patch_config, &patch_root, |_| {}).expect("patches written");
+    let patch_data = PatchData { folders: vec![patch_root], split: None, size: 224 };
+    let frames = |seed: u64, count: usize, size: [u32; 2]| SyntheticData {
+        presets: vec!["office".into()],
+        seeds: vec![seed],
+        frames_per_sequence: count,
+        size,
+        ..SyntheticData::default()
+    };
+    let data = TrainingData {
+        images: render_synthetic(&frames(8031, 4, [320, 240]), &library).expect("frames render"),
+        validation: render_synthetic(&frames(8032, 1, [96, 72]), &library).expect("frames render"),
+        patches: Some(PatchSet::open(&patch_data).expect("patches listed")),
+    };
+    println!("threads: {}", rayon::current_num_threads());
+    for name in env_list("NET_BENCH_NETS", "lite,fcn8s") {
+        let Some(architecture) = Architecture::from_name(&name) else {
+            println!("unknown network {name}");
+            continue;
+        };
+        let batch_size = if architecture == Architecture::Lite { 8 } else { 1 };
+        let config = TrainConfig {
+            architecture,
+            patches: Some(patch_data.clone()),
+            batch_size,
+            stages: training_stages(architecture, iterations),
+            checkpoint_every: 0,
+            validate_every: iterations,
+            ..TrainConfig::default()
+        };
+        // The clock of each stage's first step and of its last.
+        let mut clocks: Vec<(Option<Instant>, Option<Instant>)> = vec![(None, None); config.stages.len()];
+        let card = ModelCard::untrained(architecture, None, [224, 224]);
+        let out = dir.path().join(architecture.name());
+        let stop = std::sync::atomic::AtomicBool::new(false);
+        train(&config, card, &data, &out, &stop, |p| {
+            let clock = &mut clocks[p.stage];
+            match p.iteration {
+                1 => clock.0 = Some(Instant::now()),
+                i if i == p.iterations => clock.1 = Some(Instant::now()),
+                _ => {}
+            }
+        })
+        .expect("training runs");
+        for (stage, clock) in config.stages.iter().zip(&clocks) {
+            if let (Some(first), Some(last)) = clock {
+                let images = (iterations - 1) * batch_size;
+                let rate = images as f64 / (*last - *first).as_secs_f64().max(1e-9);
+                println!(
+                    "train_{}_{}_images_per_s: {rate:.3} (224x224, batch {batch_size})",
+                    architecture.name(),
+                    stage.name
+                );
+            }
+        }
+        drop(std::fs::remove_dir_all(&out));
+    }
+}
+
 fn main() {
     // As the `matfusion` tool runs (see `matfusion_core::memory`).
     println!("allocator_keeps_freed_memory: {}", matfusion_core::memory::keep_freed_memory());
@@ -160,5 +264,8 @@ fn main() {
     }
     if parts.iter().any(|p| p == "speed") {
         speed();
+    }
+    if parts.iter().any(|p| p == "training") {
+        training();
     }
 }
