@@ -18,5 +18,5 @@ pub use output::write_run;
 pub use report::write_run_report;
 #[cfg(feature = "rerun")]
 pub use rerun_log::write_rerun;
-pub use run::{run, Progress, RunResult, RunSummary, Schedule, StageThreads, StageTimes};
+pub use run::{run, Progress, RunResult, RunSummary, Schedule, StageEnds, StageThreads, StageTimes};
 pub use segmenter::{NetworkSegmenter, Segmenter, SimulatedSegmenter};

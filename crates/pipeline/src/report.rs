@@ -252,9 +252,11 @@ td,th{{border:1px solid #ccc;padding:3px 8px;text-align:right}} th{{background:#
          <tr><td>tracking (median per frame)</td><td>{:.1}</td></tr><tr><td>tracking (mean per frame)</td><td>{:.1}</td></tr>\
          <tr><td>segmentation (mean per keyframe)</td><td>{:.1}</td></tr><tr><td>mapping (mean per keyframe)</td><td>{:.1}</td></tr>\
          <tr><td>re-integration after loop closures (total)</td><td>{:.1}</td></tr></table>\
-         <p>Threads: tracking {}, segmentation {}, mapping {}.</p>",
+         <p>Threads: tracking {}, segmentation {}, mapping {}.</p>\
+         <p>Each stage's last work ended at (s from the start): tracking {:.2}, final optimisation {:.2}, segmentation {:.2}, mapping {:.2} (the recording spans {:.2} s).</p>",
         st.read_ms_mean, st.tracking_ms_median, st.tracking_ms_mean, st.segmentation_ms_mean, st.mapping_ms_mean, st.reintegration_ms_total,
-        s.threads.tracking, s.threads.segmentation, s.threads.mapping
+        s.threads.tracking, s.threads.segmentation, s.threads.mapping,
+        s.ends.tracking_s, s.ends.optimisation_s, s.ends.segmentation_s, s.ends.mapping_s, s.sequence_s
     );
     if let Some(confusion) = &input.confusion {
         let sc = confusion.scores();

@@ -73,6 +73,20 @@ pub struct StageThreads {
     pub mapping: usize,
 }
 
+/// When each stage finished its last work, seconds from the start of the run: the critical path of a run whose
+/// real-time factor is above 1 (the stage that finishes last after the tracker is the one behind).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize)]
+pub struct StageEnds {
+    /// The tracker's last frame.
+    pub tracking_s: f64,
+    /// The final pose-graph optimisation, after the last frame.
+    pub optimisation_s: f64,
+    /// The segmentation worker's last keyframe.
+    pub segmentation_s: f64,
+    /// The mapper's last keyframe or re-integration (the final poses' included): the end of the run.
+    pub mapping_s: f64,
+}
+
 /// What `summary.json` holds.
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct RunSummary {
@@ -108,6 +122,8 @@ pub struct RunSummary {
     pub stages: StageTimes,
     /// Per-stage pool sizes.
     pub threads: StageThreads,
+    /// When each stage finished.
+    pub ends: StageEnds,
     /// Peak resident memory of the process, MB (Linux `VmHWM`; 0 where unknown).
     pub peak_memory_mb: f64,
     /// ATE RMSE against the dataset's ground truth, metres.
@@ -190,6 +206,7 @@ pub fn run(
     let mut keyframe_slot: HashMap<usize, usize> = HashMap::new();
     let mut handled = 0;
     let mut last_timestamp = t0;
+    let mut ends = StageEnds::default();
 
     let (frame_tx, frame_rx) = sync_channel::<(usize, Result<RgbdFrame>, f64)>(config.queues.frames);
     let (job_tx, job_rx) = sync_channel::<KeyframeJob>(config.queues.keyframes);
@@ -206,10 +223,11 @@ pub fn run(
         scope.spawn(move || read_frames(dataset, frames, schedule, t0, start, stop, frame_tx, dropped));
         let segment_map_tx = map_tx.clone();
         let not_segmented = &not_segmented;
-        scope.spawn(move || {
+        let segmentation = scope.spawn(move || {
             in_own_pool("segment", threads.segmentation, || {
                 segment_keyframes(segmenter, min_interval_s, not_segmented, job_rx, segment_map_tx, prediction_tx)
-            })
+            });
+            start.elapsed().as_secs_f64()
         });
         let correction_interval_s = config.mapping.correction_interval_s;
         let mapper = scope
@@ -268,11 +286,17 @@ pub fn run(
                 });
             }
         });
+        ends.tracking_s = start.elapsed().as_secs_f64();
         drop(job_tx);
         slam.finish().map_err(slam_error)?;
+        ends.optimisation_s = start.elapsed().as_secs_f64();
         let _ = map_tx.send(MapperMessage::Corrections(all_poses(&slam)));
         drop(map_tx);
-        mapper.join().map_err(|_| Error::Invalid("the mapping thread panicked".into()))?
+        let outcome = mapper.join().map_err(|_| Error::Invalid("the mapping thread panicked".into()))?;
+        ends.mapping_s = start.elapsed().as_secs_f64();
+        ends.segmentation_s =
+            segmentation.join().map_err(|_| Error::Invalid("the segmentation thread panicked".into()))?;
+        outcome
     })?;
 
     // Single-frame predictions, for eval-map, matched to their keyframes.
@@ -329,6 +353,7 @@ pub fn run(
             reintegration_ms_total: mapper_outcome.reintegration_seconds * 1e3,
         },
         threads,
+        ends,
         peak_memory_mb: peak_memory_mb(),
         ate_rmse_m,
         segmenter: segmenter_name,

@@ -36,6 +36,11 @@ fn offline_and_realtime_runs_write_every_output() {
     assert!(s.ate_rmse_m.unwrap() < 0.02, "{s:?}");
     assert!(!s.interrupted && s.unreadable_frames.is_empty());
     assert_eq!(result.keyframes.iter().filter(|k| k.prediction.is_some()).count(), s.keyframes);
+    // The stages' ends in the order a run finishes them (the mapper last: it takes the final poses), within its
+    // wall time.
+    let e = s.ends;
+    assert!(0.0 < e.tracking_s && e.tracking_s <= e.optimisation_s && e.optimisation_s <= e.mapping_s, "{e:?}");
+    assert!(0.0 < e.segmentation_s && e.segmentation_s <= s.wall_s && e.mapping_s <= s.wall_s, "{e:?} {s:?}");
     let out = dir.path().join("run");
     std::fs::create_dir(&out).unwrap();
     write_run(&out, &result, &config()).unwrap();
@@ -56,6 +61,7 @@ fn offline_and_realtime_runs_write_every_output() {
     assert_eq!(summary["frames"], 60);
     assert!(summary["realtime_factor"].as_f64().unwrap() > 0.0);
     assert!(summary["ate_rmse_m"].as_f64().unwrap() < 0.02);
+    assert_eq!(summary["ends"]["mapping_s"].as_f64(), Some(e.mapping_s));
     // The written config reads back as the effective one.
     assert_eq!(PipelineConfig::from_toml_file(&out.join("config.toml")).unwrap(), config());
 
@@ -67,6 +73,7 @@ fn offline_and_realtime_runs_write_every_output() {
     assert_eq!(s.keyframes_labelled, s.keyframes);
     // Real time cannot finish before the recording has played (2 s at 30 Hz, less one frame).
     assert!(s.wall_s >= 59.0 / 30.0 - 0.05, "{}", s.wall_s);
+    assert!(s.ends.tracking_s >= 59.0 / 30.0 - 0.05, "{:?}", s.ends);
 }
 
 #[test]

@@ -119,6 +119,11 @@ pub fn run(args: &Args) -> Result<()> {
     println!("mapping_ms_mean: {:.2}", s.stages.mapping_ms_mean);
     let t = s.threads;
     println!("threads: tracking {} segmentation {} mapping {}", t.tracking, t.segmentation, t.mapping);
+    let e = s.ends;
+    println!(
+        "stages_end_s: tracking {:.2} optimisation {:.2} segmentation {:.2} mapping {:.2}",
+        e.tracking_s, e.optimisation_s, e.segmentation_s, e.mapping_s
+    );
     println!("peak_memory_mb: {:.0}", s.peak_memory_mb);
     if let Some(ate) = s.ate_rmse_m {
         println!("ate_rmse_m: {ate:.4}");
