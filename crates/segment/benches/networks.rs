@@ -251,7 +251,7 @@ fn training() {
                 );
             }
         }
-        drop(std::fs::remove_dir_all(&out));
+        let _ = std::fs::remove_dir_all(&out);
     }
 }
 
