@@ -209,6 +209,7 @@ pub fn run(
     let mut ends = StageEnds::default();
 
     let (frame_tx, frame_rx) = sync_channel::<(usize, Result<RgbdFrame>, f64)>(config.queues.frames);
+    let frame_queue = FrameQueue { capacity: config.queues.frames, queued: AtomicUsize::new(0) };
     let (job_tx, job_rx) = sync_channel::<KeyframeJob>(config.queues.keyframes);
     let (map_tx, map_rx) = sync_channel::<MapperMessage>(config.queues.keyframes);
     let (prediction_tx, prediction_rx) = std::sync::mpsc::channel::<Prediction>();
@@ -220,7 +221,8 @@ pub fn run(
 
     let mapper_outcome = std::thread::scope(|scope| -> Result<MapperOutcome> {
         let dropped = &dropped;
-        scope.spawn(move || read_frames(dataset, frames, schedule, t0, start, stop, frame_tx, dropped));
+        let frame_queue = &frame_queue;
+        scope.spawn(move || read_frames(dataset, frames, schedule, t0, start, stop, frame_tx, frame_queue, dropped));
         let segment_map_tx = map_tx.clone();
         let not_segmented = &not_segmented;
         let segmentation = scope.spawn(move || {
@@ -236,6 +238,7 @@ pub fn run(
         // The tracker on a worker of the global pool, as `matfusion_slam::run_sequence` runs it.
         rayon::scope(|_| {
             'frames: for (index, frame, read_s) in frame_rx {
+                frame_queue.queued.fetch_sub(1, Ordering::AcqRel);
                 // Dropped frames never reach this loop, so every index up to this one has been handled.
                 handled = index + 1;
                 read_seconds.push(read_s);
@@ -368,8 +371,16 @@ fn all_poses(slam: &Slam) -> Vec<(usize, Pose)> {
     slam.keyframes().iter().map(|k| (k.id, slam.keyframe_pose(k.id))).collect()
 }
 
+/// The frames between the reader and the tracker: the channel's capacity and how many are in it (the channel
+/// itself does not say), so that real time can drop a frame before decoding it.
+struct FrameQueue {
+    capacity: usize,
+    queued: AtomicUsize,
+}
+
 /// The reader thread: decodes frames in order; in real time it waits for each frame's timestamp and drops a frame
-/// that finds the queue full.
+/// that finds the queue full, before decoding it: a tracker that is behind leaves the reader's core to the other
+/// stages instead of to frames that are thrown away (a colour and a depth PNG each).
 #[allow(clippy::too_many_arguments)]
 fn read_frames(
     dataset: &dyn Dataset,
@@ -379,6 +390,7 @@ fn read_frames(
     start: Instant,
     stop: &AtomicBool,
     frame_tx: SyncSender<(usize, Result<RgbdFrame>, f64)>,
+    queue: &FrameQueue,
     dropped: &AtomicUsize,
 ) {
     for index in 0..frames {
@@ -391,23 +403,27 @@ fn read_frames(
             if let Some(wait) = due.and_then(|due| due.checked_sub(start.elapsed())) {
                 std::thread::sleep(wait);
             }
+            if queue.queued.load(Ordering::Acquire) >= queue.capacity {
+                dropped.fetch_add(1, Ordering::Relaxed);
+                continue;
+            }
         }
         let read_start = Instant::now();
         let frame = dataset.frame(index);
         let item = (index, frame, read_start.elapsed().as_secs_f64());
-        match schedule {
-            Schedule::Offline => {
-                if frame_tx.send(item).is_err() {
-                    break;
-                }
+        // Counted before it is sent, so that the tracker's count of it never comes first.
+        queue.queued.fetch_add(1, Ordering::AcqRel);
+        // Err(true): the tracker has gone; Err(false): the queue was full (real time only).
+        let sent = match schedule {
+            Schedule::Offline => frame_tx.send(item).map_err(|_| true),
+            Schedule::Realtime => frame_tx.try_send(item).map_err(|e| matches!(e, TrySendError::Disconnected(_))),
+        };
+        if let Err(disconnected) = sent {
+            queue.queued.fetch_sub(1, Ordering::AcqRel);
+            if disconnected {
+                break;
             }
-            Schedule::Realtime => match frame_tx.try_send(item) {
-                Ok(()) => {}
-                Err(TrySendError::Full(_)) => {
-                    dropped.fetch_add(1, Ordering::Relaxed);
-                }
-                Err(TrySendError::Disconnected(_)) => break,
-            },
+            dropped.fetch_add(1, Ordering::Relaxed);
         }
     }
 }

@@ -202,3 +202,76 @@ fn an_mcap_and_a_ros1_bag_of_a_synthetic_sequence_give_the_folders_trajectory() 
         }
     }
 }
+
+/// A dataset that counts the frames read from it.
+struct CountingReads {
+    inner: Box<dyn matfusion_io::Dataset>,
+    reads: std::sync::atomic::AtomicUsize,
+}
+
+impl matfusion_io::Dataset for CountingReads {
+    fn header(&self) -> &matfusion_io::dataset::DatasetHeader {
+        self.inner.header()
+    }
+    fn len(&self) -> usize {
+        self.inner.len()
+    }
+    fn timestamp(&self, index: usize) -> f64 {
+        self.inner.timestamp(index)
+    }
+    fn frame(&self, index: usize) -> matfusion_core::Result<matfusion_core::RgbdFrame> {
+        self.reads.fetch_add(1, Ordering::Relaxed);
+        self.inner.frame(index)
+    }
+    fn listed_images(&self) -> (usize, usize) {
+        self.inner.listed_images()
+    }
+    fn image_paths(&self, index: usize) -> (std::path::PathBuf, std::path::PathBuf) {
+        self.inner.image_paths(index)
+    }
+}
+
+/// The simulated segmenter, taking longer than the two-second recording for the first keyframe, so that the
+/// tracker falls behind the camera.
+struct SlowStart(SimulatedSegmenter, bool);
+
+impl Segmenter for SlowStart {
+    fn name(&self) -> String {
+        self.0.name()
+    }
+
+    fn segment(
+        &mut self,
+        frame: &matfusion_core::RgbdFrame,
+    ) -> matfusion_core::Result<matfusion_core::ClassProbabilities> {
+        if !std::mem::replace(&mut self.1, true) {
+            std::thread::sleep(std::time::Duration::from_millis(2500));
+        }
+        self.0.segment(frame)
+    }
+}
+
+#[test]
+fn real_time_drops_frames_before_reading_them_and_still_labels_every_keyframe() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = synthetic_folder(dir.path(), 60);
+    let dataset =
+        CountingReads { inner: open_dataset(&data, &DatasetConfig::default()).unwrap(), reads: Default::default() };
+    // One keyframe waiting at most: while the slow segmenter works, the tracker waits for the keyframe queue, and
+    // the frames behind it find their own queue full.
+    let mut config = config();
+    config.queues.keyframes = 1;
+    config.queues.frames = 1;
+    let stop = AtomicBool::new(false);
+    let segmenter = Box::new(SlowStart(SimulatedSegmenter::default(), false));
+    let result = run(&dataset, 60, &config, Some(segmenter), Schedule::Realtime, &stop, |_| {}).unwrap();
+    let s = &result.summary;
+    let keyframes: Vec<usize> = result.keyframes.iter().map(|k| k.index).collect();
+    assert!(s.dropped_frames > 0, "keyframes at {keyframes:?}: {s:?}");
+    assert_eq!(s.frames_tracked + s.dropped_frames + s.lost_frames + s.slam.skipped_frames, 60, "{s:?}");
+    assert_eq!(s.keyframes_labelled, s.keyframes, "{s:?}");
+    // Frames dropped for a full queue are not read first (a frame can still be dropped after reading, when the
+    // queue fills while it is decoded).
+    let reads = dataset.reads.load(Ordering::Relaxed);
+    assert!(reads < 60 && reads + s.dropped_frames >= 60, "{reads} read, {} dropped", s.dropped_frames);
+}
