@@ -30,6 +30,20 @@ fn env_list(name: &str, default: &str) -> Vec<String> {
     std::env::var(name).unwrap_or_else(|_| default.into()).split(',').map(|s| s.trim().to_string()).collect()
 }
 
+/// The networks of `NET_BENCH_NETS` (`default` without it); an unknown name is reported and skipped.
+fn networks(default: &str) -> Vec<Architecture> {
+    env_list("NET_BENCH_NETS", default)
+        .iter()
+        .filter_map(|name| {
+            let architecture = Architecture::from_name(name);
+            if architecture.is_none() {
+                println!("unknown network {name}");
+            }
+            architecture
+        })
+        .collect()
+}
+
 fn ort_python() -> Option<PathBuf> {
     match std::env::var("ORT_PYTHON") {
         Ok(p) if p == "none" => None,
@@ -83,11 +97,7 @@ fn speed() {
     let repeats: usize = std::env::var("NET_BENCH_REPEATS").ok().and_then(|v| v.parse().ok()).unwrap_or(3);
     let ort = ort_python();
     println!("threads: {}", rayon::current_num_threads());
-    for name in env_list("NET_BENCH_NETS", "lite,fcn8s-slim,fcn32s,fcn8s") {
-        let Some(architecture) = Architecture::from_name(&name) else {
-            println!("unknown network {name}");
-            continue;
-        };
+    for architecture in networks("lite,fcn8s-slim,fcn32s,fcn8s") {
         let net = Network::new(architecture, 23, &device);
         let crf = CrfRnn::new(23, CrfRnnConfig::default(), &device);
         let coarse_crf = CrfRnn::new(23, CrfRnnConfig { subsample: 2, ..CrfRnnConfig::default() }, &device);
@@ -211,11 +221,7 @@ fn training() {
         patches: Some(PatchSet::open(&patch_data).expect("patches listed")),
     };
     println!("threads: {}", rayon::current_num_threads());
-    for name in env_list("NET_BENCH_NETS", "lite,fcn8s") {
-        let Some(architecture) = Architecture::from_name(&name) else {
-            println!("unknown network {name}");
-            continue;
-        };
+    for architecture in networks("lite,fcn8s") {
         let batch_size = if architecture == Architecture::Lite { 8 } else { 1 };
         let config = TrainConfig {
             architecture,
