@@ -157,12 +157,11 @@ impl Kernel {
     /// [`Kernel::prepare`] for f32 with rows padded to `V` whole vectors (`tail`: the last vector's class lanes).
     pub(crate) fn prepare_padded<const V: usize>(
         &self,
-        q: &[f32],
-        classes: usize,
+        q: crate::simd::Rows<'_>,
         tail: wide::f32x8,
         workspace: &mut PaddedWorkspace,
     ) {
-        self.lattice.splat_blur_padded::<V>(q, classes, tail, self.scaling(false).input, workspace);
+        self.lattice.splat_blur_padded::<V>(q, tail, self.scaling(false).input, workspace);
     }
 
     /// The messages after [`Kernel::prepare_padded`], times `weight`.

@@ -26,7 +26,7 @@ use serde::{Deserialize, Serialize};
 
 pub use kernel::{Kernel, KernelWorkspace, Normalization};
 pub use lattice::Lattice;
-pub use meanfield::{ClassMatrix, CrfGradients, DenseCrf, MeanFieldTrace, PairwiseTerm};
+pub use meanfield::{ClassMatrix, CrfGradients, DenseCrf, MarginalStorage, MeanFieldTrace, PairwiseTerm};
 pub use real::Real;
 
 /// Errors of the dense CRF: inputs that do not fit together or are not finite.
@@ -76,6 +76,8 @@ pub struct DenseCrfConfig {
     pub normalization: Normalization,
     /// Leave each pixel's message to itself out (Algorithm 1's j ≠ i); pydensecrf keeps it.
     pub exclude_self: bool,
+    /// How inference stores the marginals between its steps.
+    pub marginal_storage: MarginalStorage,
 }
 
 impl Default for DenseCrfConfig {
@@ -91,6 +93,7 @@ impl Default for DenseCrfConfig {
             xyz_gauss: 0.01,
             normalization: Normalization::Symmetric,
             exclude_self: false,
+            marginal_storage: MarginalStorage::default(),
         }
     }
 }
@@ -117,7 +120,8 @@ impl DenseCrfConfig {
                 weight: ClassMatrix::scaled_identity(classes, self.compat_bilateral as f64),
             },
         ];
-        DenseCrf::new(classes, terms, ClassMatrix::potts(classes, 1.0))
+        Ok(DenseCrf::new(classes, terms, ClassMatrix::potts(classes, 1.0))?
+            .with_marginal_storage(self.marginal_storage))
     }
 
     /// Checks that every kernel standard deviation is positive and every weight finite.

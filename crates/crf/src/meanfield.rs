@@ -13,7 +13,7 @@ use rayon::prelude::*;
 use crate::kernel::{Kernel, KernelWorkspace};
 use crate::lattice::PaddedWorkspace;
 use crate::real::Real;
-use crate::simd;
+use crate::simd::{self, Rows};
 use crate::CrfError;
 
 mod padded;
@@ -180,6 +180,57 @@ pub struct PairwiseTerm {
     pub weight: ClassMatrix,
 }
 
+/// How f32 inference stores the marginals it passes from one mean-field step to the next (up to 32 classes;
+/// other class counts, f64 and [`DenseCrf::forward`]'s trace keep their element type).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum MarginalStorage {
+    /// IEEE binary16, computed in f32: half the memory traffic, 14–18 % less time per inference at 640×480. On the
+    /// TUM frame of the comparison with pydensecrf (23 labels, 5 / 10 iterations) 2 / 1 labels of 307 200 differ
+    /// from pydensecrf's, and the marginals by 3.5 / 6.0·10⁻⁷ on average but by up to 2.5 / 1.5·10⁻³ where two
+    /// labels nearly tie: mean field with strong kernels amplifies any rounding there (with f32 storage, 0 labels
+    /// and at most 8.6 / 13·10⁻⁶).
+    #[default]
+    Half,
+    /// f32: pydensecrf's marginals to float rounding.
+    Single,
+}
+
+/// An element type for the marginals between f32 inference steps ([`MarginalStorage`]).
+trait StoredMarginal: Copy + Default {
+    /// Values per pixel for `classes` classes.
+    fn row_len(classes: usize) -> usize;
+    /// The marginals as a step reads them.
+    fn rows(q: &[Self], classes: usize) -> Rows<'_>;
+    /// The marginals as a step writes them.
+    fn marginals(q: &mut [Self]) -> Marginals<'_>;
+}
+
+impl StoredMarginal for f32 {
+    fn row_len(classes: usize) -> usize {
+        classes
+    }
+    fn rows(values: &[f32], classes: usize) -> Rows<'_> {
+        Rows::F32 { values, classes }
+    }
+    fn marginals(q: &mut [f32]) -> Marginals<'_> {
+        Marginals::Interleaved(q)
+    }
+}
+
+/// Binary16 bits, each row whole vectors.
+impl StoredMarginal for u16 {
+    fn row_len(classes: usize) -> usize {
+        8 * classes.div_ceil(8)
+    }
+    fn rows(q: &[u16], _: usize) -> Rows<'_> {
+        Rows::Half(q)
+    }
+    fn marginals(q: &mut [u16]) -> Marginals<'_> {
+        Marginals::Half(q)
+    }
+}
+
 /// A fully connected CRF over n pixels and L classes.
 #[derive(Debug, Clone)]
 pub struct DenseCrf {
@@ -187,6 +238,7 @@ pub struct DenseCrf {
     pixels: usize,
     terms: Vec<PairwiseTerm>,
     compatibility: ClassMatrix,
+    storage: MarginalStorage,
 }
 
 /// The marginals after each iteration, kept for the backward pass.
@@ -226,7 +278,18 @@ impl DenseCrf {
         {
             return Err(CrfError::Invalid("pairwise terms disagree in pixels or classes".into()));
         }
-        Ok(DenseCrf { classes, pixels, terms, compatibility })
+        Ok(DenseCrf { classes, pixels, terms, compatibility, storage: MarginalStorage::default() })
+    }
+
+    /// The same CRF with inference storing its marginals between steps as `storage` says.
+    pub fn with_marginal_storage(mut self, storage: MarginalStorage) -> Self {
+        self.storage = storage;
+        self
+    }
+
+    /// How inference stores the marginals between steps.
+    pub fn marginal_storage(&self) -> MarginalStorage {
+        self.storage
     }
 
     /// Number of labels.
@@ -346,23 +409,35 @@ impl DenseCrf {
     }
 
     /// The f32 steps for at most 32 classes: `Q⁰ = softmax(−U)`, then `iterations` steps, the last one (or `Q⁰`)
-    /// into `last`; the others interleaved.
+    /// into `last`; the marginals between steps stored as [`MarginalStorage`] says.
     fn padded_inference(&self, unary: Energies<'_>, iterations: usize, last: Marginals<'_>) {
-        let len = match &last {
-            Marginals::Interleaved(rows) => rows.len(),
-            Marginals::Planar { q, .. } => q.len(),
+        let pixels = match &last {
+            Marginals::Interleaved(rows) => rows.len() / self.classes,
+            Marginals::Half(rows) => rows.len() / (8 * self.classes.div_ceil(8)),
+            Marginals::Planar { labels, .. } => labels.len(),
         };
+        match self.storage {
+            MarginalStorage::Half => self.padded_steps::<u16>(unary, iterations, pixels, last),
+            MarginalStorage::Single => self.padded_steps::<f32>(unary, iterations, pixels, last),
+        }
+    }
+
+    /// [`DenseCrf::padded_inference`] with the marginals between steps stored as `E`.
+    fn padded_steps<E: StoredMarginal>(&self, unary: Energies<'_>, iterations: usize, pixels: usize, last: Marginals) {
+        let l = self.classes;
         let mut padded = Vec::new();
-        let mut step = |q: Option<&[f32]>, out: Marginals<'_>| self.padded_step(unary, q, out, &mut padded);
+        let mut step =
+            |q: Option<&[E]>, out: Marginals<'_>| self.padded_step(unary, q.map(|q| E::rows(q, l)), out, &mut padded);
         if iterations == 0 {
             step(None, last);
             return;
         }
-        let mut q = vec![0f32; len];
-        step(None, Marginals::Interleaved(&mut q));
-        let mut next = vec![0f32; if iterations > 1 { len } else { 0 }];
+        let len = pixels * E::row_len(l);
+        let mut q = vec![E::default(); len];
+        step(None, E::marginals(&mut q));
+        let mut next = vec![E::default(); if iterations > 1 { len } else { 0 }];
         for _ in 1..iterations {
-            step(Some(&q), Marginals::Interleaved(&mut next));
+            step(Some(&q), E::marginals(&mut next));
             std::mem::swap(&mut q, &mut next);
         }
         step(Some(&q), last);
@@ -372,7 +447,7 @@ impl DenseCrf {
     fn padded_step(
         &self,
         unary: Energies<'_>,
-        q: Option<&[f32]>,
+        q: Option<Rows<'_>>,
         out: Marginals<'_>,
         workspaces: &mut Vec<PaddedWorkspace>,
     ) -> bool {
@@ -392,7 +467,7 @@ impl DenseCrf {
         let l = self.classes;
         if let (Some(unary), Some(q), Some(next)) = (T::as_f32(unary), T::as_f32(q), T::as_f32_mut(next)) {
             let (unary, next) = (Energies::Interleaved(unary), Marginals::Interleaved(next));
-            if self.padded_step(unary, Some(q), next, &mut state.padded) {
+            if self.padded_step(unary, Some(Rows::F32 { values: q, classes: l }), next, &mut state.padded) {
                 return;
             }
         }

@@ -5,6 +5,8 @@
 
 use wide::{f32x8, i32x8};
 
+pub(crate) mod half;
+
 const LANES: usize = 8;
 
 /// Loads `values[start..]` (fewer than eight: the rest is `fill`) into one vector.
@@ -97,6 +99,26 @@ pub(crate) fn sum(values: &[f32]) -> f32 {
 
 /// One pixel's values for up to `8 V` classes, in whole vectors; the lanes past the class count are padding.
 pub(crate) type Row<const V: usize> = [f32x8; V];
+
+/// Pixels' rows of marginals as a mean-field step reads them.
+#[derive(Clone, Copy)]
+pub(crate) enum Rows<'a> {
+    /// `classes` f32 values per pixel, one row after the other.
+    F32 { values: &'a [f32], classes: usize },
+    /// Binary16 rows of whole vectors, padding zero ([`half`]).
+    Half(&'a [u16]),
+}
+
+impl Rows<'_> {
+    /// Pixel i's row, its padding lanes zero.
+    #[inline(always)]
+    pub(crate) fn row<const V: usize>(self, i: usize, tail: f32x8) -> Row<V> {
+        match self {
+            Rows::F32 { values, classes } => load_row_masked::<V>(values, i * classes, tail),
+            Rows::Half(rows) => half::load_row::<V>(rows, i),
+        }
+    }
+}
 
 /// The lanes of a row's last vector that hold classes (all bits set) and those that are padding (zero), for
 /// `classes` values in `V` vectors.

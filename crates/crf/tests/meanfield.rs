@@ -1,7 +1,8 @@
 //! Mean-field inference and its backward pass.
 
 use matfusion_crf::{
-    infer, ClassMatrix, DenseCrf, DenseCrfConfig, Kernel, Lattice, MeanFieldTrace, Normalization, PairwiseTerm,
+    infer, ClassMatrix, DenseCrf, DenseCrfConfig, Kernel, Lattice, MarginalStorage, MeanFieldTrace, Normalization,
+    PairwiseTerm,
 };
 
 fn noise(seed: u64, n: usize) -> Vec<f64> {
@@ -310,15 +311,23 @@ fn f32_inference_equals_the_f64_reference_for_any_class_count() {
         {
             let config = DenseCrfConfig { exclude_self, normalization, ..Default::default() };
             let crf = crf_with_matrices_on(&rgb, w, h, &config, l, learned, 31);
+            let single = crf.clone().with_marginal_storage(MarginalStorage::Single);
             let reference = crf.marginals(&unary, 5).unwrap();
-            let ours = crf.marginals(&unary32, 5).unwrap();
+            let ours = single.marginals(&unary32, 5).unwrap();
             let worst = ours.iter().zip(&reference).map(|(&a, &b)| (a as f64 - b).abs()).fold(0.0, f64::max);
             assert!(worst < 2e-5, "L = {l}, learned = {learned}, exclude_self = {exclude_self}: max |ΔQ| {worst:e}");
+            // Binary16 marginals between the steps: within their rounding, as amplified by the steps after it.
+            let half = crf.clone().with_marginal_storage(MarginalStorage::Half).marginals(&unary32, 5).unwrap();
+            let worst_half = half.iter().zip(&reference).map(|(&a, &b)| (a as f64 - b).abs()).fold(0.0, f64::max);
+            assert!(
+                worst_half < 2e-3,
+                "L = {l}, learned = {learned}, exclude_self = {exclude_self}: binary16 max |ΔQ| {worst_half:e}"
+            );
             // Planar in and out (`infer`'s layout, which the f32 steps read and write directly) gives the same
-            // marginals and their argmax, also for zero and one iterations.
+            // marginals and their argmax, also for zero and one iterations, with either storage.
             let n = w * h;
             let planar = matfusion_crf::interleaved_to_planar(&unary32, l);
-            for iterations in [0, 1, 5] {
+            for (crf, iterations) in [&single, &crf].into_iter().flat_map(|c| [0, 1, 5].map(|i| (c, i))) {
                 let (q_planar, labels) = crf.infer_planar(&planar, iterations).unwrap();
                 let q = crf.marginals(&unary32, iterations).unwrap();
                 for i in 0..n {

@@ -6,7 +6,7 @@
 use std::path::PathBuf;
 use std::process::Command;
 
-use matfusion_crf::{infer, DenseCrfConfig};
+use matfusion_crf::{infer, DenseCrfConfig, MarginalStorage};
 use matfusion_io::npy::{read_npy, NpyData};
 
 fn python() -> Option<PathBuf> {
@@ -47,18 +47,30 @@ fn labels_and_marginals_agree_with_pydensecrf() {
     let NpyData::U8(rgb) = image.data else { panic!("image is not uint8") };
     let unary = load("unary.npy");
     assert_eq!(unary.shape, vec![23, h, w]);
-    let crf = DenseCrfConfig::default().build(&rgb, w, h, 23, None).unwrap();
-    for iterations in [5usize, 10] {
-        let (q, labels) = infer(&crf, &unary.to_f32(), iterations).unwrap();
-        let reference_labels = load(&format!("labels_it{iterations}.npy")).to_i64().unwrap();
-        let reference_q = load(&format!("q_it{iterations}.npy")).to_f32();
-        let agree =
-            labels.iter().zip(&reference_labels).filter(|(&a, &b)| a as i64 == b).count() as f64 / labels.len() as f64;
-        let max_dq = q.iter().zip(&reference_q).map(|(a, b)| (a - b).abs()).fold(0f32, f32::max);
-        eprintln!("{iterations} iterations: labels agree on {:.5} of pixels, max |ΔQ| {max_dq:.2e}", agree);
-        assert!(agree >= 0.99, "{iterations} iterations: agreement {agree}");
-        // Same algorithm in f32 with a different summation order: differences stay at float rounding (measured
-        // 8.6e-6 at 5 iterations).
-        assert!(max_dq < 1e-4, "{iterations} iterations: max |ΔQ| {max_dq}");
+    // Tolerances per storage of the marginals between iterations: labels agreeing (the issue asks ≥ 99 %), the
+    // largest and the mean |ΔQ|. f32 is the same algorithm with another summation order, so it differs by float
+    // rounding (measured: all labels, 8.6e-6 / 1.3e-5 at most at 5 / 10 iterations). Binary16 rounds the marginals
+    // between steps, which mean field amplifies where two labels nearly tie (measured: 2 / 1 labels differ, at most
+    // 2.5e-3 / 1.5e-3, on average 3.5e-7 / 6.0e-7).
+    let cases = [(MarginalStorage::Single, 0.99999, 1e-4, 1e-7), (MarginalStorage::Half, 0.9999, 1e-2, 5e-6)];
+    for (storage, min_agree, max_tolerance, mean_tolerance) in cases {
+        let crf =
+            DenseCrfConfig { marginal_storage: storage, ..Default::default() }.build(&rgb, w, h, 23, None).unwrap();
+        for iterations in [5usize, 10] {
+            let (q, labels) = infer(&crf, &unary.to_f32(), iterations).unwrap();
+            let reference_labels = load(&format!("labels_it{iterations}.npy")).to_i64().unwrap();
+            let reference_q = load(&format!("q_it{iterations}.npy")).to_f32();
+            let agree = labels.iter().zip(&reference_labels).filter(|(&a, &b)| a as i64 == b).count() as f64
+                / labels.len() as f64;
+            let max_dq = q.iter().zip(&reference_q).map(|(a, b)| (a - b).abs()).fold(0f32, f32::max);
+            let mean_dq = q.iter().zip(&reference_q).map(|(a, b)| (a - b).abs() as f64).sum::<f64>() / q.len() as f64;
+            eprintln!(
+                "{storage:?}, {iterations} iterations: labels agree on {agree:.6} of pixels, |ΔQ| at most \
+                 {max_dq:.2e}, mean {mean_dq:.2e}"
+            );
+            assert!(agree >= min_agree, "{storage:?}, {iterations} iterations: agreement {agree}");
+            assert!(max_dq < max_tolerance, "{storage:?}, {iterations} iterations: max |ΔQ| {max_dq}");
+            assert!(mean_dq < mean_tolerance, "{storage:?}, {iterations} iterations: mean |ΔQ| {mean_dq}");
+        }
     }
 }

@@ -7,7 +7,7 @@ use rayon::prelude::*;
 use wide::f32x8;
 
 use super::{slice_alpha, sum_partials, Lattice, Scaling, NONE};
-use crate::simd::{axpy_row, load_row_masked, Row};
+use crate::simd::{axpy_row, half, load_row_masked, Row, Rows};
 
 /// Lattice points per parallel task of a blur step.
 const BLUR_BLOCK: usize = 1024;
@@ -22,12 +22,11 @@ pub struct PaddedWorkspace {
 }
 
 impl Lattice {
-    /// Splats `s_in ⊙ q` (n points × `classes` values, at most 8 `V`) onto the lattice and blurs it, forward,
-    /// into `workspace` for [`Lattice::slice_padded`].
+    /// Splats `s_in ⊙ q` (n points' rows of at most 8 `V` values) onto the lattice and blurs it, forward, into
+    /// `workspace` for [`Slicer`].
     pub(crate) fn splat_blur_padded<const V: usize>(
         &self,
-        q: &[f32],
-        classes: usize,
+        q: Rows<'_>,
         tail: f32x8,
         input_scale: Option<&[f32]>,
         workspace: &mut PaddedWorkspace,
@@ -43,7 +42,15 @@ impl Lattice {
             let rows = buffer.as_chunks_mut::<V>().0;
             // Both ends clamped: with more threads than the image has chunks of points, the last ones are empty.
             let points = (t * chunk).min(n)..((t + 1) * chunk).min(n);
-            with_simplex_size!(d, _D, R => self.splat_points::<V, R>(q, classes, tail, input_scale, points, rows))
+            // The storage dispatched once per thread, not per row.
+            match q {
+                Rows::F32 { values, classes } => with_simplex_size!(d, _D, R => self.splat_points::<V, R>(
+                    |i| load_row_masked::<V>(values, i * classes, tail), input_scale, points, rows
+                )),
+                Rows::Half(half_rows) => with_simplex_size!(d, _D, R => self.splat_points::<V, R>(
+                    |i| half::load_row::<V>(half_rows, i), input_scale, points, rows
+                )),
+            }
         });
         workspace.values.resize(m * V, f32x8::ZERO);
         workspace.next.resize(m * V, f32x8::ZERO);
@@ -87,9 +94,7 @@ impl Lattice {
     #[inline(always)]
     fn splat_points<const V: usize, const R: usize>(
         &self,
-        q: &[f32],
-        classes: usize,
-        tail: f32x8,
+        q: impl Fn(usize) -> Row<V>,
         input_scale: Option<&[f32]>,
         points: std::ops::Range<usize>,
         rows: &mut [Row<V>],
@@ -98,7 +103,7 @@ impl Lattice {
         let vertices = self.vertex[points.start * r..points.end * r].chunks_exact(r);
         let weights = self.weight[points.start * r..points.end * r].chunks_exact(r);
         for ((i, vertices), weights) in points.zip(vertices).zip(weights) {
-            let x = load_row_masked::<V>(q, i * classes, tail);
+            let x = q(i);
             let s = input_scale.map_or(1.0, |f| f[i]);
             for (&p, &b) in vertices.iter().zip(weights) {
                 axpy_row(&mut rows[p as usize], b * s, &x);

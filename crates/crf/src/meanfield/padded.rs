@@ -9,7 +9,7 @@ use wide::f32x8;
 
 use super::{column_major, DenseCrf, Structure};
 use crate::lattice::{PaddedWorkspace, Slicer};
-use crate::simd::{self, Columns, Row};
+use crate::simd::{self, half, Columns, Row, Rows};
 
 /// The unary energies −log p of a step.
 #[derive(Clone, Copy)]
@@ -52,6 +52,8 @@ pub(super) fn blocked_energies(unary: &[f32], classes: usize) -> Vec<f32> {
 pub(super) enum Marginals<'a> {
     /// n × L, pixel-major (the next step's input).
     Interleaved(&'a mut [f32]),
+    /// Binary16 rows of whole vectors ([`half`]): the next step's input within inference.
+    Half(&'a mut [u16]),
     /// L × n, class-major, with each pixel's most probable label.
     Planar { q: &'a mut [f32], labels: &'a mut [i32] },
 }
@@ -62,6 +64,7 @@ const BLOCK: usize = 256;
 /// One block's share of the output.
 enum BlockOut<'a> {
     Rows(&'a mut [f32]),
+    Half(&'a mut [u16]),
     Planes(Vec<&'a mut [f32]>, &'a mut [i32]),
 }
 
@@ -69,7 +72,7 @@ enum BlockOut<'a> {
 struct Step<'a, const V: usize> {
     crf: &'a DenseCrf,
     /// The previous marginals (none for Q⁰ = softmax(−U)).
-    q: Option<&'a [f32]>,
+    q: Option<Rows<'a>>,
     /// Each kernel's messages, times its scalar weight for the Potts model with scalar weights.
     slicers: Vec<Slicer<'a, V>>,
     /// That model's Potts penalty.
@@ -86,31 +89,33 @@ impl DenseCrf {
     pub(super) fn step_padded<const V: usize>(
         &self,
         unary: Energies<'_>,
-        q: Option<&[f32]>,
+        q: Option<Rows<'_>>,
         out: Marginals<'_>,
         workspaces: &mut Vec<PaddedWorkspace>,
     ) {
         let l = self.classes;
         let n = match &out {
             Marginals::Interleaved(rows) => rows.len() / l,
+            Marginals::Half(rows) => rows.len() / half::row_len::<V>(),
             Marginals::Planar { labels, .. } => labels.len(),
         };
         let tail = simd::tail_mask::<V>(l);
         workspaces.resize_with(self.terms.len(), PaddedWorkspace::default);
         if let Some(q) = q {
             for (term, workspace) in self.terms.iter().zip(workspaces.iter_mut()) {
-                term.kernel.prepare_padded::<V>(q, l, tail, workspace);
+                term.kernel.prepare_padded::<V>(q, tail, workspace);
             }
         }
         let step = Step::<V>::new(self, q, workspaces, tail);
-        split_blocks(out, l).into_par_iter().enumerate().for_each(|(b, block)| step.block(b, n, unary, block));
+        split_blocks::<V>(out, l).into_par_iter().enumerate().for_each(|(b, block)| step.block(b, n, unary, block));
     }
 }
 
 /// The output divided into the blocks' disjoint parts.
-fn split_blocks(out: Marginals<'_>, l: usize) -> Vec<BlockOut<'_>> {
+fn split_blocks<const V: usize>(out: Marginals<'_>, l: usize) -> Vec<BlockOut<'_>> {
     match out {
         Marginals::Interleaved(rows) => rows.chunks_mut(l * BLOCK).map(BlockOut::Rows).collect(),
+        Marginals::Half(rows) => rows.chunks_mut(half::row_len::<V>() * BLOCK).map(BlockOut::Half).collect(),
         Marginals::Planar { q, labels } => crate::plane_pieces(q, l, BLOCK)
             .into_iter()
             .zip(labels.chunks_mut(BLOCK))
@@ -122,7 +127,7 @@ fn split_blocks(out: Marginals<'_>, l: usize) -> Vec<BlockOut<'_>> {
 impl<'a, const V: usize> Step<'a, V> {
     /// The step from `q` with the kernels' splats and blurs of it in `workspaces`: the class matrices in the forms
     /// the per-pixel updates use.
-    fn new(crf: &'a DenseCrf, q: Option<&'a [f32]>, workspaces: &'a [PaddedWorkspace], tail: f32x8) -> Self {
+    fn new(crf: &'a DenseCrf, q: Option<Rows<'a>>, workspaces: &'a [PaddedWorkspace], tail: f32x8) -> Self {
         let l = crf.classes;
         let scalar_weights: Option<Vec<f32>> = crf
             .terms
@@ -163,8 +168,8 @@ impl<'a, const V: usize> Step<'a, V> {
 
     /// Pixel i's row of the previous marginals (padding zero), for the self messages.
     #[inline(always)]
-    fn q_row(&self, q: &[f32], i: usize) -> Row<V> {
-        simd::load_row_masked::<V>(q, i * self.crf.classes, self.tail)
+    fn q_row(&self, q: Rows<'_>, i: usize) -> Row<V> {
+        q.row::<V>(i, self.tail)
     }
 
     /// The pairwise part of pixel i's update, `Z_i + U_i`: `−μ Σ_k W_k M_k` (Potts: `a (P_i − Σ_j P_ij)`).
@@ -285,6 +290,11 @@ impl<'a, const V: usize> Step<'a, V> {
                         simd::store_row(o, (k + r) * l, l, z, k + r + 1 < count);
                     }
                 }
+                BlockOut::Half(o) => {
+                    for (r, z) in simd::transpose_columns(&columns).iter().enumerate() {
+                        half::store_row(o, k + r, z, self.tail);
+                    }
+                }
                 BlockOut::Planes(planes, labels) => {
                     for (plane, z) in planes.iter_mut().zip(columns.as_flattened()) {
                         plane[k..k + 8].copy_from_slice(&z.to_array());
@@ -314,6 +324,7 @@ impl<'a, const V: usize> Step<'a, V> {
             simd::softmax_row(&mut z, self.tail);
             match &mut out {
                 BlockOut::Rows(o) => simd::store_row(o, k * l, l, &z, k + 1 < count),
+                BlockOut::Half(o) => half::store_row(o, k, &z, self.tail),
                 BlockOut::Planes(planes, labels) => {
                     let values = flatten(&z);
                     for (plane, &v) in planes.iter_mut().zip(&values) {
@@ -380,9 +391,9 @@ mod tests {
         let mut workspaces = vec![PaddedWorkspace::default(), PaddedWorkspace::default()];
         let tail = simd::tail_mask::<V>(l);
         for (term, workspace) in crf.terms.iter().zip(workspaces.iter_mut()) {
-            term.kernel.prepare_padded::<V>(&q, l, tail, workspace);
+            term.kernel.prepare_padded::<V>(Rows::F32 { values: &q, classes: l }, tail, workspace);
         }
-        let step = Step::<V>::new(&crf, Some(&q), &workspaces, tail);
+        let step = Step::<V>::new(&crf, Some(Rows::F32 { values: &q, classes: l }), &workspaces, tail);
         assert!(!step.combined_blocks.is_empty(), "L = {l}: full matrices take the transposed path");
         for i0 in [0, 8, 256, w * h - 8] {
             let columns = step.pairwise_columns(i0);
