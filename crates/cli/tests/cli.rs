@@ -329,8 +329,16 @@ fn crf_smooths_noisy_unaries_and_refuses_bad_input() {
     let correct = (0..w * h).filter(|&i| labels[i] == ((i % w) >= w / 2) as i64).count();
     assert_eq!(correct, w * h, "the CRF must remove every wrong unary");
     assert_eq!(read_npy(&q).unwrap().shape, vec![2, h, w]);
+    // f32 marginals between the iterations: the same labels here.
+    let single = run([args(&unary_path), vec!["--marginals".into(), "f32".into()]].concat());
+    assert!(single.status.success(), "{}", String::from_utf8_lossy(&single.stderr));
+    assert_eq!(read_npy(&out).unwrap().to_i64().unwrap(), labels);
 
     std::fs::remove_file(&out).unwrap();
+    assert_one_line_error(
+        &run([args(&unary_path), vec!["--marginals".into(), "f64".into()]].concat()),
+        "use half or f32",
+    );
     let wrong_shape = dir.path().join("wrong.npy");
     write_f32_npy(&wrong_shape, vec![2, h, w - 1], vec![0.5; 2 * h * (w - 1)]);
     assert_one_line_error(&run(args(&wrong_shape)), "wrong.npy");

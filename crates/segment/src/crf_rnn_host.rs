@@ -319,7 +319,8 @@ fn batch_crf<T: Real>(
         PairwiseTerm { kernel: smooth, weight: weight(0)? },
         PairwiseTerm { kernel: appearance, weight: weight(1)? },
     ];
-    let crf = DenseCrf::new(l, terms, ClassMatrix::new(l, to_f64(compatibility))?)?;
+    let crf = DenseCrf::new(l, terms, ClassMatrix::new(l, to_f64(compatibility))?)?
+        .with_marginal_storage(config.crf.marginal_storage);
     let unary = planar_to_interleaved(&logits[b * l * n..(b + 1) * l * n], l).into_iter().map(|v| -v).collect();
     Ok((crf, unary))
 }

@@ -4,7 +4,7 @@ use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use anyhow::{bail, Context, Result};
-use matfusion_crf::{infer, DenseCrfConfig, DepthPositions, Normalization};
+use matfusion_crf::{infer, DenseCrfConfig, DepthPositions, MarginalStorage, Normalization};
 use matfusion_io::camera_file::{read_camera_file, Preset};
 use matfusion_io::images::{read_colour, read_depth_png};
 use matfusion_io::npy::{pending_npy, read_npy, NpyArray, NpyData};
@@ -63,6 +63,10 @@ pub struct Args {
     /// Leave each pixel's message to itself out (the seed's Algorithm 1); pydensecrf keeps it.
     #[arg(long)]
     exclude_self: bool,
+    /// Marginals between iterations: half (binary16, faster; pydensecrf's labels at all but a few pixels) or f32
+    /// (pydensecrf's marginals to float rounding).
+    #[arg(long, default_value = "half")]
+    marginals: String,
 }
 
 fn read_image(path: &Path) -> Result<(Vec<u8>, usize, usize)> {
@@ -85,6 +89,11 @@ pub fn run(args: &Args) -> Result<()> {
         "divide-by-ones" => Normalization::DivideByOnes,
         "none" => Normalization::None,
         other => bail!("unknown normalization `{other}`: use symmetric, divide-by-ones or none"),
+    };
+    let marginal_storage = match args.marginals.as_str() {
+        "half" => MarginalStorage::Half,
+        "f32" => MarginalStorage::Single,
+        other => bail!("unknown --marginals `{other}`: use half or f32"),
     };
     let (rgb, width, height) = read_image(&args.image)?;
     let unary = read_npy(&args.unary)?;
@@ -141,6 +150,7 @@ pub fn run(args: &Args) -> Result<()> {
         xyz_gauss: args.xyz_sigma_gauss,
         normalization,
         exclude_self: args.exclude_self,
+        marginal_storage,
     };
     let start = Instant::now();
     let crf = config.build(&rgb, width, height, classes, depth.as_ref())?;
