@@ -1,6 +1,7 @@
 //! Dense-CRF speed, side by side with pydensecrf (Krähenbühl's code) in the same run when the bench venv exists.
 //! Run: `cargo bench -p matfusion-crf --bench crf` (prints `key: value` lines). `CRF_BENCH_SIZES=640x480,224x224`
-//! picks sizes; `CRF_BENCH_PEER=0` skips pydensecrf.
+//! picks sizes; `CRF_BENCH_PEER=0` skips pydensecrf; `CRF_BENCH_ROUNDS` (default 5) sets the alternating rounds of
+//! the comparison with it.
 
 use std::path::PathBuf;
 use std::process::Command;
@@ -8,7 +9,8 @@ use std::time::Instant;
 
 use matfusion_crf::kernel::{bilateral_features, position_features};
 use matfusion_crf::{
-    infer, ClassMatrix, DenseCrf, DenseCrfConfig, DepthPositions, Kernel, KernelWorkspace, Normalization, PairwiseTerm,
+    infer, ClassMatrix, DenseCrf, DenseCrfConfig, DepthPositions, Kernel, KernelWorkspace, MarginalStorage,
+    Normalization, PairwiseTerm,
 };
 
 fn noise(seed: u64, n: usize) -> Vec<f32> {
@@ -75,7 +77,8 @@ fn peer(w: usize, h: usize) -> Option<(f64, f64, f64)> {
     let dir = tempfile::tempdir().ok()?;
     let out = Command::new(venv.join("venv/bin/python"))
         .arg(script)
-        .args(["--width", &w.to_string(), "--height", &h.to_string(), "--iters", "5", "10", "--no-save-q", "--out-dir"])
+        .args(["--width", &w.to_string(), "--height", &h.to_string(), "--iters", "5", "10", "--no-save-q"])
+        .args(["--repeats", "1", "--out-dir"])
         .arg(dir.path())
         .output()
         .ok()?;
@@ -195,12 +198,50 @@ fn main() {
         let depth_it5 = median_ms(|| drop(infer(&depth_crf, &unary, 5).unwrap()), reps);
         println!("{tag}_depth_aware_setup_ms: {depth_setup:.1}");
         println!("{tag}_depth_aware_it5_ms: {depth_it5:.1}");
-        if let Some((p_setup, p5, p10)) = peer(w, h) {
-            println!("{tag}_pydensecrf_setup_ms: {p_setup:.1}");
-            println!("{tag}_pydensecrf_it5_ms: {p5:.1}");
-            println!("{tag}_pydensecrf_it10_ms: {p10:.1}");
-            println!("{tag}_speedup_total_it5: {:.2}", (p_setup + p5) / (setup + it5));
-            println!("{tag}_speedup_total_it10: {:.2}", (p_setup + p10) / (setup + it10));
-        }
+        compare_with_peer(&tag, w, h, &rgb, &unary, labels);
+    }
+}
+
+/// Setup + inference, ours (both storages of the marginals) and pydensecrf's, in alternating rounds of one run
+/// each: this machine's speed moves by 2–3× within minutes, and the ratio of two medians measured a minute apart
+/// (ours first, then the peer's) showed those moves as much as the code. Prints each round's ratios and their
+/// medians.
+fn compare_with_peer(tag: &str, w: usize, h: usize, rgb: &[u8], unary: &[f32], labels: usize) {
+    let rounds = std::env::var("CRF_BENCH_ROUNDS").ok().and_then(|v| v.parse::<usize>().ok()).unwrap_or(5);
+    let time = |f: &mut dyn FnMut()| {
+        let t = Instant::now();
+        f();
+        t.elapsed().as_secs_f64() * 1000.0
+    };
+    let ours = |storage: MarginalStorage| {
+        let config = DenseCrfConfig { marginal_storage: storage, ..DenseCrfConfig::default() };
+        Kernel::clear_position_cache();
+        let mut crf = None;
+        let setup = time(&mut || crf = Some(config.build(rgb, w, h, labels, None).unwrap()));
+        let crf = crf.unwrap();
+        let it5 = time(&mut || drop(infer(&crf, unary, 5).unwrap()));
+        let it10 = time(&mut || drop(infer(&crf, unary, 10).unwrap()));
+        [setup + it5, setup + it10]
+    };
+    let mut ratios: Vec<[f64; 4]> = Vec::new();
+    for round in 0..rounds {
+        let (half, single) = (ours(MarginalStorage::Half), ours(MarginalStorage::Single));
+        let Some((p_setup, p5, p10)) = peer(w, h) else { return };
+        let peer = [p_setup + p5, p_setup + p10];
+        println!(
+            "{tag}_round{round}_ms: ours (binary16 marginals) {:.1} / {:.1}, ours (f32) {:.1} / {:.1}, pydensecrf \
+             {:.1} / {:.1} (setup + 5 / 10 iterations; pydensecrf setup {p_setup:.1})",
+            half[0], half[1], single[0], single[1], peer[0], peer[1]
+        );
+        ratios.push([peer[0] / half[0], peer[1] / half[1], peer[0] / single[0], peer[1] / single[1]]);
+    }
+    let median = |k: usize| {
+        let mut v: Vec<f64> = ratios.iter().map(|r| r[k]).collect();
+        v.sort_by(f64::total_cmp);
+        v.get(v.len() / 2).copied().unwrap_or(f64::NAN)
+    };
+    let each = |k: usize| ratios.iter().map(|r| format!("{:.2}", r[k])).collect::<Vec<_>>().join(" ");
+    for (k, name) in ["it5", "it10", "it5_f32_marginals", "it10_f32_marginals"].iter().enumerate() {
+        println!("{tag}_speedup_total_{name}: {:.2} (median of rounds: {})", median(k), each(k));
     }
 }
