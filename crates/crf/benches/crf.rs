@@ -54,15 +54,21 @@ fn png_decode(bytes: &[u8]) -> Option<(usize, usize, Vec<u8>)> {
 }
 
 fn median_ms(mut f: impl FnMut(), repeats: usize) -> f64 {
-    let mut times: Vec<f64> = (0..repeats)
-        .map(|_| {
-            let t = Instant::now();
-            f();
-            t.elapsed().as_secs_f64() * 1000.0
-        })
-        .collect();
-    times.sort_by(f64::total_cmp);
-    times[times.len() / 2]
+    median(
+        (0..repeats)
+            .map(|_| {
+                let t = Instant::now();
+                f();
+                t.elapsed().as_secs_f64() * 1000.0
+            })
+            .collect(),
+    )
+}
+
+/// The middle value (the upper one of an even count; NaN for none).
+fn median(mut values: Vec<f64>) -> f64 {
+    values.sort_by(f64::total_cmp);
+    values.get(values.len() / 2).copied().unwrap_or(f64::NAN)
 }
 
 /// pydensecrf's figures for the same size, from `../shared/bench/densecrf_bench.py`.
@@ -208,19 +214,14 @@ fn main() {
 /// medians.
 fn compare_with_peer(tag: &str, w: usize, h: usize, rgb: &[u8], unary: &[f32], labels: usize) {
     let rounds = std::env::var("CRF_BENCH_ROUNDS").ok().and_then(|v| v.parse::<usize>().ok()).unwrap_or(5);
-    let time = |f: &mut dyn FnMut()| {
-        let t = Instant::now();
-        f();
-        t.elapsed().as_secs_f64() * 1000.0
-    };
     let ours = |storage: MarginalStorage| {
         let config = DenseCrfConfig { marginal_storage: storage, ..DenseCrfConfig::default() };
         Kernel::clear_position_cache();
-        let mut crf = None;
-        let setup = time(&mut || crf = Some(config.build(rgb, w, h, labels, None).unwrap()));
-        let crf = crf.unwrap();
-        let it5 = time(&mut || drop(infer(&crf, unary, 5).unwrap()));
-        let it10 = time(&mut || drop(infer(&crf, unary, 10).unwrap()));
+        let start = Instant::now();
+        let crf = config.build(rgb, w, h, labels, None).unwrap();
+        let setup = start.elapsed().as_secs_f64() * 1000.0;
+        let it5 = median_ms(|| drop(infer(&crf, unary, 5).unwrap()), 1);
+        let it10 = median_ms(|| drop(infer(&crf, unary, 10).unwrap()), 1);
         [setup + it5, setup + it10]
     };
     let mut ratios: Vec<[f64; 4]> = Vec::new();
@@ -235,13 +236,12 @@ fn compare_with_peer(tag: &str, w: usize, h: usize, rgb: &[u8], unary: &[f32], l
         );
         ratios.push([peer[0] / half[0], peer[1] / half[1], peer[0] / single[0], peer[1] / single[1]]);
     }
-    let median = |k: usize| {
-        let mut v: Vec<f64> = ratios.iter().map(|r| r[k]).collect();
-        v.sort_by(f64::total_cmp);
-        v.get(v.len() / 2).copied().unwrap_or(f64::NAN)
-    };
     let each = |k: usize| ratios.iter().map(|r| format!("{:.2}", r[k])).collect::<Vec<_>>().join(" ");
     for (k, name) in ["it5", "it10", "it5_f32_marginals", "it10_f32_marginals"].iter().enumerate() {
-        println!("{tag}_speedup_total_{name}: {:.2} (median of rounds: {})", median(k), each(k));
+        println!(
+            "{tag}_speedup_total_{name}: {:.2} (median of rounds: {})",
+            median(ratios.iter().map(|r| r[k]).collect()),
+            each(k)
+        );
     }
 }

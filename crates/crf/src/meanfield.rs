@@ -221,7 +221,7 @@ impl StoredMarginal for f32 {
 /// Binary16 bits, each row whole vectors.
 impl StoredMarginal for u16 {
     fn row_len(classes: usize) -> usize {
-        8 * classes.div_ceil(8)
+        simd::half::row_len_for(classes)
     }
     fn rows(q: &[u16], _: usize) -> Rows<'_> {
         Rows::Half(q)
@@ -411,11 +411,7 @@ impl DenseCrf {
     /// The f32 steps for at most 32 classes: `Q⁰ = softmax(−U)`, then `iterations` steps, the last one (or `Q⁰`)
     /// into `last`; the marginals between steps stored as [`MarginalStorage`] says.
     fn padded_inference(&self, unary: Energies<'_>, iterations: usize, last: Marginals<'_>) {
-        let pixels = match &last {
-            Marginals::Interleaved(rows) => rows.len() / self.classes,
-            Marginals::Half(rows) => rows.len() / (8 * self.classes.div_ceil(8)),
-            Marginals::Planar { labels, .. } => labels.len(),
-        };
+        let pixels = last.pixels(self.classes);
         match self.storage {
             MarginalStorage::Half => self.padded_steps::<u16>(unary, iterations, pixels, last),
             MarginalStorage::Single => self.padded_steps::<f32>(unary, iterations, pixels, last),

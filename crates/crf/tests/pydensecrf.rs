@@ -52,18 +52,22 @@ fn labels_and_marginals_agree_with_pydensecrf() {
     // rounding (measured: all labels, 8.6e-6 / 1.3e-5 at most at 5 / 10 iterations). Binary16 rounds the marginals
     // between steps, which mean field amplifies where two labels nearly tie (measured: 2 / 1 labels differ, at most
     // 2.5e-3 / 1.5e-3, on average 3.5e-7 / 6.0e-7).
+    let unary = unary.to_f32();
+    // The reference labels and marginals per iteration count.
+    let references: Vec<(usize, Vec<i64>, Vec<f32>)> = [5usize, 10]
+        .into_iter()
+        .map(|i| (i, load(&format!("labels_it{i}.npy")).to_i64().unwrap(), load(&format!("q_it{i}.npy")).to_f32()))
+        .collect();
     let cases = [(MarginalStorage::Single, 0.99999, 1e-4, 1e-7), (MarginalStorage::Half, 0.9999, 1e-2, 5e-6)];
     for (storage, min_agree, max_tolerance, mean_tolerance) in cases {
         let crf =
             DenseCrfConfig { marginal_storage: storage, ..Default::default() }.build(&rgb, w, h, 23, None).unwrap();
-        for iterations in [5usize, 10] {
-            let (q, labels) = infer(&crf, &unary.to_f32(), iterations).unwrap();
-            let reference_labels = load(&format!("labels_it{iterations}.npy")).to_i64().unwrap();
-            let reference_q = load(&format!("q_it{iterations}.npy")).to_f32();
-            let agree = labels.iter().zip(&reference_labels).filter(|(&a, &b)| a as i64 == b).count() as f64
+        for (iterations, reference_labels, reference_q) in &references {
+            let (q, labels) = infer(&crf, &unary, *iterations).unwrap();
+            let agree = labels.iter().zip(reference_labels).filter(|(&a, &b)| a as i64 == b).count() as f64
                 / labels.len() as f64;
-            let max_dq = q.iter().zip(&reference_q).map(|(a, b)| (a - b).abs()).fold(0f32, f32::max);
-            let mean_dq = q.iter().zip(&reference_q).map(|(a, b)| (a - b).abs() as f64).sum::<f64>() / q.len() as f64;
+            let max_dq = q.iter().zip(reference_q).map(|(a, b)| (a - b).abs()).fold(0f32, f32::max);
+            let mean_dq = q.iter().zip(reference_q).map(|(a, b)| (a - b).abs() as f64).sum::<f64>() / q.len() as f64;
             eprintln!(
                 "{storage:?}, {iterations} iterations: labels agree on {agree:.6} of pixels, |ΔQ| at most \
                  {max_dq:.2e}, mean {mean_dq:.2e}"

@@ -94,11 +94,7 @@ impl DenseCrf {
         workspaces: &mut Vec<PaddedWorkspace>,
     ) {
         let l = self.classes;
-        let n = match &out {
-            Marginals::Interleaved(rows) => rows.len() / l,
-            Marginals::Half(rows) => rows.len() / half::row_len::<V>(),
-            Marginals::Planar { labels, .. } => labels.len(),
-        };
+        let n = out.pixels(l);
         let tail = simd::tail_mask::<V>(l);
         workspaces.resize_with(self.terms.len(), PaddedWorkspace::default);
         if let Some(q) = q {
@@ -108,6 +104,17 @@ impl DenseCrf {
         }
         let step = Step::<V>::new(self, q, workspaces, tail);
         split_blocks::<V>(out, l).into_par_iter().enumerate().for_each(|(b, block)| step.block(b, n, unary, block));
+    }
+}
+
+impl Marginals<'_> {
+    /// The pixels these marginals are for, with `classes` classes.
+    pub(super) fn pixels(&self, classes: usize) -> usize {
+        match self {
+            Marginals::Interleaved(rows) => rows.len() / classes,
+            Marginals::Half(rows) => rows.len() / half::row_len_for(classes),
+            Marginals::Planar { labels, .. } => labels.len(),
+        }
     }
 }
 

@@ -50,6 +50,11 @@ pub(crate) const fn row_len<const V: usize>() -> usize {
     8 * V
 }
 
+/// Values per pixel of the rows for `classes` classes (whole vectors).
+pub(crate) const fn row_len_for(classes: usize) -> usize {
+    8 * classes.div_ceil(8)
+}
+
 /// Pixel i's row of `rows` (`8 V` binary16 values per pixel).
 #[inline(always)]
 pub(crate) fn load_row<const V: usize>(rows: &[u16], i: usize) -> Row<V> {
