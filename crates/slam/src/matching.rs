@@ -39,11 +39,21 @@ pub struct Match {
 /// Hamming distance of two 256-bit descriptors.
 #[inline]
 pub fn hamming(a: &Descriptor, b: &Descriptor) -> u32 {
-    let word = |d: &Descriptor, i: usize| {
+    hamming_words(&words(a), &words(b))
+}
+
+/// A descriptor as four little-endian 64-bit words.
+#[inline]
+fn words(d: &Descriptor) -> [u64; 4] {
+    std::array::from_fn(|i| {
         let w = &d[i * 8..];
         u64::from_le_bytes([w[0], w[1], w[2], w[3], w[4], w[5], w[6], w[7]])
-    };
-    (0..4).map(|i| (word(a, i) ^ word(b, i)).count_ones()).sum()
+    })
+}
+
+#[inline(always)]
+fn hamming_words(a: &[u64; 4], b: &[u64; 4]) -> u32 {
+    (0..4).map(|i| (a[i] ^ b[i]).count_ones()).sum()
 }
 
 /// (index, best distance, second-best distance) before any candidate.
@@ -72,51 +82,139 @@ fn passes(config: &MatchConfig, best: u32, second: u32) -> bool {
     best <= config.max_distance && (second == u32::MAX || (best as f32) < config.ratio * second as f32)
 }
 
+/// Bits of a row's index within its block in the packed column minima of [`match_mutual`].
+const BLOCK_ROW_BITS: u32 = 6;
+
 /// Query rows per parallel task of [`match_mutual`]: each task keeps its own column minima (one entry per train
-/// descriptor), so larger blocks mean fewer of them to merge.
-const MUTUAL_BLOCK: usize = 64;
+/// descriptor), so larger blocks mean fewer of them to merge. 64 rows let a column's minimum pack distance (≤ 256)
+/// and row into one u16.
+const MUTUAL_BLOCK: usize = 1 << BLOCK_ROW_BITS;
 
 /// One row block of [`match_mutual`]: each row's (best column, best, second-best distance), and each column's
-/// (best distance, row) within the block.
-type BlockBest = (Vec<(usize, u32, u32)>, Vec<(u32, usize)>);
+/// packed minimum within the block (`distance << BLOCK_ROW_BITS | row in block`).
+type BlockBest = (Vec<(usize, u32, u32)>, Vec<u16>);
+
+/// Lanes of the per-lane minima in [`best_two_of_row`] (one AVX2 register of u16).
+const ROW_LANES: usize = 16;
+
+/// Takes `x` into the two smallest values `(best, second)` so far (equal values count twice).
+#[inline(always)]
+fn take_smallest_two(best: &mut u16, second: &mut u16, x: u16) {
+    *second = (*second).min((*best).max(x));
+    *best = (*best).min(x);
+}
+
+/// (best index, best, second-best distance) of one row of distances (`u32::MAX` for a missing second), the first
+/// of equal distances being the best, as [`keep_best_two`] keeps them. The two smallest are kept per lane without
+/// branches (the loop vectorises) and merged at the end; then one scan finds where the best is.
+fn best_two_of_row(distances: &[u16]) -> (usize, u32, u32) {
+    let (mut best, mut second) = ([u16::MAX; ROW_LANES], [u16::MAX; ROW_LANES]);
+    let chunks = distances.chunks_exact(ROW_LANES);
+    let tail = chunks.remainder();
+    for chunk in chunks {
+        for l in 0..ROW_LANES {
+            take_smallest_two(&mut best[l], &mut second[l], chunk[l]);
+        }
+    }
+    let (mut b, mut s) = (u16::MAX, u16::MAX);
+    for x in best.into_iter().chain(second).chain(tail.iter().copied()) {
+        take_smallest_two(&mut b, &mut s, x);
+    }
+    let index = distances.iter().position(|&d| d == b).unwrap_or(usize::MAX);
+    // Distances are at most 256, so u16::MAX only ever means "none".
+    (index, b as u32, if s == u16::MAX { u32::MAX } else { s as u32 })
+}
+
+/// Hamming distances of `query` to every descriptor of `train`, into `out` (same length).
+fn row_distances(query: &[u64; 4], train: &[[u64; 4]], out: &mut [u16]) {
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx512vpopcntdq") && std::arch::is_x86_feature_detected!("avx512f") {
+        // SAFETY: the features the function is compiled for were just detected on this CPU.
+        unsafe { avx512::row_distances(query, train, out) };
+        return;
+    }
+    row_distances_portable(query, train, out);
+}
+
+fn row_distances_portable(query: &[u64; 4], train: &[[u64; 4]], out: &mut [u16]) {
+    for (d, e) in out.iter_mut().zip(train) {
+        *d = hamming_words(query, e) as u16;
+    }
+}
+
+/// Distances with AVX-512's 64-bit population count: two descriptors per register, eight distances per step, seven
+/// times as fast as the AVX2 loop the compiler makes of [`hamming_words`] (0.21 vs 1.52 ms for 1005 × 1005 TUM
+/// descriptors on one core of an AMD Zen 5).
+#[cfg(target_arch = "x86_64")]
+mod avx512 {
+    use std::arch::x86_64::*;
+
+    /// The same as [`super::row_distances_portable`].
+    ///
+    /// # Safety
+    /// The CPU must have AVX-512 F and VPOPCNTDQ.
+    #[target_feature(enable = "avx512f,avx512vpopcntdq")]
+    pub(super) unsafe fn row_distances(query: &[u64; 4], train: &[[u64; 4]], out: &mut [u16]) {
+        // SAFETY: 32 bytes read from a [u64; 4].
+        let q = _mm512_broadcast_i64x4(unsafe { _mm256_loadu_si256(query.as_ptr().cast()) });
+        let even = _mm512_setr_epi64(0, 2, 4, 6, 8, 10, 12, 14);
+        let odd = _mm512_setr_epi64(1, 3, 5, 7, 9, 11, 13, 15);
+        // Adjacent pairs of 64-bit lanes of (a, b) added: eight sums, a's first.
+        let pair_sums =
+            |a, b| _mm512_add_epi64(_mm512_permutex2var_epi64(a, even, b), _mm512_permutex2var_epi64(a, odd, b));
+        let mut groups = train.chunks_exact(8);
+        let mut outs = out.chunks_exact_mut(8);
+        for (group, out) in (&mut groups).zip(&mut outs) {
+            let ptr: *const __m512i = group.as_ptr().cast();
+            // SAFETY: the group is 8 × 32 bytes, four 64-byte reads.
+            let counts: [__m512i; 4] = std::array::from_fn(|k| {
+                _mm512_popcnt_epi64(_mm512_xor_si512(unsafe { _mm512_loadu_si512(ptr.add(k)) }, q))
+            });
+            let sums = pair_sums(pair_sums(counts[0], counts[1]), pair_sums(counts[2], counts[3]));
+            // SAFETY: eight u16 written to a chunk of eight.
+            unsafe { _mm_storeu_si128(out.as_mut_ptr().cast(), _mm512_cvtepi64_epi16(sums)) };
+        }
+        super::row_distances_portable(query, groups.remainder(), outs.into_remainder());
+    }
+}
 
 /// Brute-force matches that pass the ratio test (query side) and are each other's nearest neighbours. One pass over
 /// the distance matrix: each row's best two and each column's best are found together (the column minima of the
-/// row blocks are merged in row order, so ties go to the lowest index as a column scan would).
+/// row blocks are merged in row order, so ties go to the lowest index as a column scan would). The distances of a
+/// row go to a small buffer first and the minima are taken over it without branches: against one loop with a
+/// compare-and-branch per distance, 1005 × 1005 TUM descriptors on one core of an AMD Zen 5 took 3.8 → 2.4 ms with
+/// the portable distance loop and 3.8 → 0.8 ms with AVX-512's population count (the same matches).
 pub fn match_mutual(query: &Features, train: &Features, config: &MatchConfig) -> Vec<Match> {
     let (q, t) = (&query.descriptors, &train.descriptors);
     if q.is_empty() || t.is_empty() {
         return Vec::new();
     }
+    let train_words: Vec<[u64; 4]> = t.iter().map(words).collect();
     let blocks: Vec<BlockBest> = q
         .par_chunks(MUTUAL_BLOCK)
-        .enumerate()
-        .map(|(block, rows)| {
-            let mut column_best = vec![(u32::MAX, usize::MAX); t.len()];
+        .map(|rows| {
+            let mut column_best = vec![u16::MAX; t.len()];
+            let mut distances = vec![0u16; t.len()];
             let row_best = rows
                 .iter()
                 .enumerate()
                 .map(|(k, d)| {
-                    let i = block * MUTUAL_BLOCK + k;
-                    let mut best = NO_BEST;
-                    for (j, (e, column)) in t.iter().zip(&mut column_best).enumerate() {
-                        let dist = hamming(d, e);
-                        keep_best_two(&mut best, j, dist);
-                        if dist < column.0 {
-                            *column = (dist, i);
-                        }
+                    row_distances(&words(d), &train_words, &mut distances);
+                    for (column, &dist) in column_best.iter_mut().zip(&distances) {
+                        *column = (*column).min(dist << BLOCK_ROW_BITS | k as u16);
                     }
-                    best
+                    best_two_of_row(&distances)
                 })
                 .collect();
             (row_best, column_best)
         })
         .collect();
-    let mut backward = vec![(u32::MAX, usize::MAX); t.len()];
-    for (_, columns) in &blocks {
-        for (b, &c) in backward.iter_mut().zip(columns) {
-            if c.0 < b.0 {
-                *b = c;
+    let mut backward = vec![(u16::MAX, usize::MAX); t.len()];
+    for (b, (_, columns)) in blocks.iter().enumerate() {
+        for (best, &packed) in backward.iter_mut().zip(columns) {
+            let distance = packed >> BLOCK_ROW_BITS;
+            if distance < best.0 {
+                *best = (distance, b * MUTUAL_BLOCK + (packed as usize & (MUTUAL_BLOCK - 1)));
             }
         }
     }
@@ -255,6 +353,36 @@ mod tests {
             .collect();
         assert!(expected.len() >= 100, "the case must have matches: {}", expected.len());
         assert_eq!(match_mutual(&query, &train, &config), expected);
+    }
+
+    #[test]
+    fn row_distances_equal_the_portable_loop_at_every_length() {
+        let train: Vec<[u64; 4]> = (0..45).map(|s| words(&descriptor(s))).collect();
+        let query = words(&descriptor(99));
+        for n in [0, 1, 7, 8, 9, 16, 45] {
+            let (mut fast, mut portable) = (vec![0u16; n], vec![0u16; n]);
+            row_distances(&query, &train[..n], &mut fast);
+            row_distances_portable(&query, &train[..n], &mut portable);
+            assert_eq!(fast, portable, "{n} train descriptors");
+            assert!(portable.iter().zip(&train).all(|(&d, e)| d as u32 == hamming_words(&query, e)));
+        }
+    }
+
+    #[test]
+    fn best_two_of_a_row_equals_the_branching_scan() {
+        // Short rows, rows with a tail after the 16 lanes, ties for the best (the first must win) and for the second.
+        let mut rows: Vec<Vec<u16>> = vec![vec![7], vec![5, 5], vec![9, 3, 3, 8], (0..16).map(|i| 40 - i).collect()];
+        for n in [17, 33, 100] {
+            rows.push((0..n).map(|i| ((i * 37 + 11) % 61 + 20) as u16).collect());
+        }
+        rows.push((0..50).map(|i| if i == 20 || i == 45 { 2 } else { 90 }).collect());
+        for row in rows {
+            let mut expected = NO_BEST;
+            for (j, &d) in row.iter().enumerate() {
+                keep_best_two(&mut expected, j, d as u32);
+            }
+            assert_eq!(best_two_of_row(&row), expected, "{row:?}");
+        }
     }
 
     #[test]
