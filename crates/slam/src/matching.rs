@@ -178,6 +178,20 @@ mod avx512 {
     }
 }
 
+/// Descriptors as 64-bit words: the form [`nearest`] searches.
+pub(crate) fn descriptor_words(set: &[Descriptor]) -> Vec<[u64; 4]> {
+    set.iter().map(words).collect()
+}
+
+/// The descriptor of `set` ([`descriptor_words`]) nearest to `d` (the first of equals) and its distance; `None`
+/// for an empty set. `distances` is scratch space, reused between calls.
+pub(crate) fn nearest(set: &[[u64; 4]], d: &Descriptor, distances: &mut Vec<u16>) -> Option<(usize, u32)> {
+    distances.resize(set.len(), 0);
+    row_distances(&words(d), set, distances);
+    let best = distances.iter().copied().min()?;
+    distances.iter().position(|&x| x == best).map(|i| (i, best as u32))
+}
+
 /// Brute-force matches that pass the ratio test (query side) and are each other's nearest neighbours. One pass over
 /// the distance matrix: each row's best two and each column's best are found together (the column minima of the
 /// row blocks are merged in row order, so ties go to the lowest index as a column scan would). The distances of a
@@ -189,7 +203,7 @@ pub fn match_mutual(query: &Features, train: &Features, config: &MatchConfig) ->
     if q.is_empty() || t.is_empty() {
         return Vec::new();
     }
-    let train_words: Vec<[u64; 4]> = t.iter().map(words).collect();
+    let train_words = descriptor_words(t);
     let blocks: Vec<BlockBest> = q
         .par_chunks(MUTUAL_BLOCK)
         .map(|rows| {
@@ -366,6 +380,19 @@ mod tests {
             assert_eq!(fast, portable, "{n} train descriptors");
             assert!(portable.iter().zip(&train).all(|(&d, e)| d as u32 == hamming_words(&query, e)));
         }
+    }
+
+    #[test]
+    fn nearest_is_the_first_of_the_closest_descriptors() {
+        let mut set: Vec<Descriptor> = (0..30).map(descriptor).collect();
+        let query = descriptor(7);
+        set[21] = query; // a second exact copy after index 7: the first one wins
+        let mut scratch = Vec::new();
+        assert_eq!(nearest(&descriptor_words(&set), &query, &mut scratch), Some((7, 0)));
+        let far = descriptor(500);
+        let expected = set.iter().enumerate().map(|(i, d)| (hamming(&far, d), i)).min().map(|(d, i)| (i, d));
+        assert_eq!(nearest(&descriptor_words(&set), &far, &mut scratch), expected);
+        assert_eq!(nearest(&[], &far, &mut scratch), None);
     }
 
     #[test]

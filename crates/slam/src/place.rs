@@ -8,7 +8,7 @@ use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use crate::features::Descriptor;
-use crate::matching::hamming;
+use crate::matching::{descriptor_words, nearest};
 
 /// Settings of place recognition.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -56,7 +56,7 @@ impl Vocabulary {
         let mut words: Vec<Descriptor> =
             (0..config.words).map(|k| all[((k as f64 * stride + offset) as usize).min(all.len() - 1)]).collect();
         for _ in 0..config.training_iterations {
-            let assignment: Vec<usize> = all.par_iter().map(|d| nearest(&words, d).0).collect();
+            let assignment = assign(&words, &all);
             let mut counts = vec![[0u32; 256]; words.len()];
             let mut sizes = vec![0u32; words.len()];
             for (d, &w) in all.iter().zip(&assignment) {
@@ -80,7 +80,7 @@ impl Vocabulary {
         }
         let mut containing = vec![0u32; words.len()];
         for doc in documents {
-            let mut seen: Vec<usize> = doc.par_iter().map(|d| nearest(&words, d).0).collect();
+            let mut seen = assign(&words, doc);
             seen.sort_unstable();
             seen.dedup();
             for w in seen {
@@ -105,7 +105,7 @@ impl Vocabulary {
     /// The L1-normalised tf-idf vector of an image's descriptors.
     pub fn transform(&self, descriptors: &[Descriptor]) -> BowVector {
         let mut histogram: HashMap<u32, f32> = HashMap::new();
-        let assigned: Vec<usize> = descriptors.par_iter().map(|d| nearest(&self.words, d).0).collect();
+        let assigned = assign(&self.words, descriptors);
         for w in assigned {
             *histogram.entry(w as u32).or_default() += self.idf[w];
         }
@@ -117,13 +117,10 @@ impl Vocabulary {
     }
 }
 
-/// The word nearest to `d` (the first of equals) and its distance; vocabularies have at least two words.
-fn nearest(words: &[Descriptor], d: &Descriptor) -> (usize, u32) {
-    words
-        .iter()
-        .enumerate()
-        .map(|(i, w)| (i, hamming(w, d)))
-        .fold((0, u32::MAX), |best, e| if e.1 < best.1 { e } else { best })
+/// The word nearest to each descriptor (the first of equals); vocabularies have at least two words.
+fn assign(words: &[Descriptor], descriptors: &[Descriptor]) -> Vec<usize> {
+    let words = descriptor_words(words);
+    descriptors.par_iter().map_init(Vec::new, |scratch, d| nearest(&words, d, scratch).map_or(0, |(w, _)| w)).collect()
 }
 
 impl BowVector {
