@@ -93,6 +93,7 @@ fn tum() {
     };
     let ground_truth = dataset.header().ground_truth.clone().expect("ground truth");
     println!("tum_load_average_at_start: {}", load_average());
+    println!("tum_match_distances_avx512: {}", matfusion_slam::matching::distances_use_avx512());
     let mut ours_ms = 0.0;
     for (name, loops) in [("tum_ours", true), ("tum_ours_no_loops", false)] {
         let mut config = SlamConfig::default();
@@ -318,6 +319,7 @@ fn stages() {
         });
     };
     println!("stages_load_average_at_start: {}", load_average());
+    println!("stages_match_distances_avx512: {}", matfusion_slam::matching::distances_use_avx512());
     run(1);
     run(rayon::current_num_threads());
 }

@@ -122,13 +122,23 @@ fn best_two_of_row(distances: &[u16]) -> (usize, u32, u32) {
     }
     let index = distances.iter().position(|&d| d == b).unwrap_or(usize::MAX);
     // Distances are at most 256, so u16::MAX only ever means "none".
-    (index, b as u32, if s == u16::MAX { u32::MAX } else { s as u32 })
+    let widen = |v: u16| if v == u16::MAX { u32::MAX } else { v as u32 };
+    (index, widen(b), widen(s))
+}
+
+/// Whether this CPU computes descriptor distances with AVX-512's population count (F and VPOPCNTDQ), or with the
+/// portable loop: benchmarks print it, since brute-force matching is several times faster with it.
+pub fn distances_use_avx512() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    return std::arch::is_x86_feature_detected!("avx512vpopcntdq") && std::arch::is_x86_feature_detected!("avx512f");
+    #[cfg(not(target_arch = "x86_64"))]
+    return false;
 }
 
 /// Hamming distances of `query` to every descriptor of `train`, into `out` (same length).
 fn row_distances(query: &[u64; 4], train: &[[u64; 4]], out: &mut [u16]) {
     #[cfg(target_arch = "x86_64")]
-    if std::arch::is_x86_feature_detected!("avx512vpopcntdq") && std::arch::is_x86_feature_detected!("avx512f") {
+    if distances_use_avx512() {
         // SAFETY: the features the function is compiled for were just detected on this CPU.
         unsafe { avx512::row_distances(query, train, out) };
         return;
@@ -398,7 +408,8 @@ mod tests {
     #[test]
     fn best_two_of_a_row_equals_the_branching_scan() {
         // Short rows, rows with a tail after the 16 lanes, ties for the best (the first must win) and for the second.
-        let mut rows: Vec<Vec<u16>> = vec![vec![7], vec![5, 5], vec![9, 3, 3, 8], (0..16).map(|i| 40 - i).collect()];
+        let mut rows: Vec<Vec<u16>> =
+            vec![vec![], vec![7], vec![5, 5], vec![9, 3, 3, 8], (0..16).map(|i| 40 - i).collect()];
         for n in [17, 33, 100] {
             rows.push((0..n).map(|i| ((i * 37 + 11) % 61 + 20) as u16).collect());
         }
