@@ -198,8 +198,8 @@ pub(crate) fn descriptor_words(set: &[Descriptor]) -> Vec<[u64; 4]> {
 pub(crate) fn nearest(set: &[[u64; 4]], d: &Descriptor, distances: &mut Vec<u16>) -> Option<(usize, u32)> {
     distances.resize(set.len(), 0);
     row_distances(&words(d), set, distances);
-    let best = distances.iter().copied().min()?;
-    distances.iter().position(|&x| x == best).map(|i| (i, best as u32))
+    let (index, best, _) = best_two_of_row(distances);
+    (index != usize::MAX).then_some((index, best))
 }
 
 /// Brute-force matches that pass the ratio test (query side) and are each other's nearest neighbours. One pass over
