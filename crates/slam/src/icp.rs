@@ -7,7 +7,7 @@ use matfusion_core::Pose;
 use nalgebra::{Matrix3, Matrix6, Vector3, Vector6};
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
-use wide::f32x8;
+use wide::{bytemuck, f32x8, i32x8};
 
 use crate::pyramid::{FramePyramid, Level};
 
@@ -251,11 +251,17 @@ fn gather(values: &[f32], index: &[usize; 8]) -> f32x8 {
 }
 
 /// Lane-wise index `y · width + x` of integral, in-range coordinates, 0 where `mask` is off (a safe index whose
-/// value is masked out afterwards). Masks are lanes of all ones or all zeros, so `mask & x` is x or 0.
+/// value is masked out afterwards). Masks are lanes of all ones or all zeros, so `mask & i` is i or 0.
+///
+/// In i32 lanes: f32 → i32 is one vector conversion, where f32 → usize was a saturating scalar conversion per lane
+/// (a sixth of an alignment's time). The indices fit: a level has fewer than 2³¹ pixels
+/// ([`matfusion_core::camera::MAX_IMAGE_SIDE`]²); lanes outside the image (NaN, ±∞ included) are masked off before
+/// their conversion's value is used.
 #[inline(always)]
 fn lane_index(x: f32x8, y: f32x8, width: usize, mask: f32x8) -> [usize; 8] {
-    let (x, y, on) = (x.to_array(), y.to_array(), mask.to_bitmask());
-    std::array::from_fn(|l| if on & (1 << l) != 0 { y[l] as usize * width + x[l] as usize } else { 0 })
+    let at = y.fast_trunc_int() * i32x8::splat(width as i32) + x.fast_trunc_int();
+    let at = at & bytemuck::cast::<f32x8, i32x8>(mask);
+    at.to_array().map(|i| i as u32 as usize)
 }
 
 struct LevelParams {
@@ -579,6 +585,14 @@ mod tests {
         for (k, (x, y)) in a.iter().zip(b).enumerate() {
             assert!((x - y).abs() <= 1e-3 * scale, "{what}[{k}]: {x} vs {y} (largest entry {scale})");
         }
+    }
+
+    #[test]
+    fn lane_indices_are_row_major_where_the_mask_is_on_and_zero_elsewhere() {
+        let x = f32x8::new([0.0, 5.0, 639.0, f32::NAN, f32::INFINITY, -3.0, 7.0, 1e12]);
+        let y = f32x8::new([0.0, 2.0, 479.0, 1.0, 1.0, 1.0, f32::NEG_INFINITY, 4.0]);
+        let on = f32x8::new([1.0, 1.0, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0]).simd_gt(f32x8::ZERO);
+        assert_eq!(lane_index(x, y, 640, on), [0, 2 * 640 + 5, 479 * 640 + 639, 0, 0, 0, 0, 0]);
     }
 
     #[test]
