@@ -1001,17 +1001,20 @@ fn simplex<const D: usize, const W: usize>(
 /// the simplex's instructions.
 #[inline(always)]
 fn vertex_keys<const W: usize>(mut lanes: [u16; MAX_DIM], d: usize, steps: &[u8], keys: &mut [Key<W>]) {
+    let back = (d as u16 + 1).wrapping_neg();
     let mut ones = [0u16; MAX_DIM];
     ones[..d].fill(1);
     for (key, &step) in keys.iter_mut().zip(steps).take(d + 1) {
         let words: [[u8; 8]; MAX_DIM / 4] = bytemuck::cast(lanes.map(u16::to_le));
         *key = Key(std::array::from_fn(|w| u64::from_le_bytes(words[w])));
-        for (lane, one) in lanes.iter_mut().zip(ones) {
-            *lane = lane.wrapping_add(one);
-        }
+        // One pass over all the lanes, the step's taken off where the lane number matches (an axis of d, the
+        // implied coordinate, matches none), so the lanes stay in a vector register. Taking it off the one lane
+        // in place (`lanes[axis] -= d + 1`) was a 16-bit store that the next key's 64-bit loads could not take
+        // from the store buffer: a stall per vertex, 15 % of building the appearance lattice at 640×480.
         let axis = step as usize;
-        if axis < d {
-            lanes[axis] = lanes[axis].wrapping_sub(d as u16 + 1);
+        for k in 0..MAX_DIM {
+            let step_lane = if k == axis && k < d { back } else { 0 };
+            lanes[k] = lanes[k].wrapping_add(ones[k]).wrapping_add(step_lane);
         }
     }
 }
