@@ -22,6 +22,24 @@ fn load(values: &[f32], start: usize, fill: f32) -> f32x8 {
     f32x8::new(block)
 }
 
+/// Asks the cache for `values[start..start + len]` before it is read (a hint: nothing happens where the range
+/// leaves the slice or the target has no prefetch instruction).
+#[inline(always)]
+pub(crate) fn prefetch(values: &[f32], start: usize, len: usize) {
+    #[cfg(target_arch = "x86_64")]
+    if let Some(range) = values.get(start..start + len) {
+        use std::arch::x86_64::{_mm_prefetch, _MM_HINT_T0};
+        // One address per 64-byte line of the range, the last element's included.
+        let last = len.saturating_sub(1);
+        for k in (0..len).step_by(16).chain(std::iter::once(last)) {
+            // SAFETY: the address is inside `range`, and a prefetch changes no state the program can see.
+            unsafe { _mm_prefetch::<_MM_HINT_T0>(range.as_ptr().wrapping_add(k).cast()) };
+        }
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    let _ = (values, start, len);
+}
+
 /// Stores the first `values.len() − start` lanes (at most eight) of `v` at `values[start..]`.
 #[inline(always)]
 fn store(values: &mut [f32], start: usize, v: f32x8) {

@@ -24,6 +24,16 @@ pub(super) enum Energies<'a> {
     Blocked(&'a [f32]),
 }
 
+impl Energies<'_> {
+    /// The values, in either layout. Both keep pixels 8 g .. 8 g + 8 (a group) in one contiguous run of
+    /// `8 classes` values, at `8 g classes`.
+    fn values(&self) -> &[f32] {
+        match self {
+            Energies::Interleaved(u) | Energies::Blocked(u) => u,
+        }
+    }
+}
+
 /// Planar energies (`[class][pixel]`, `classes` per pixel) in the layout of [`Energies::Blocked`].
 pub(super) fn blocked_energies(unary: &[f32], classes: usize) -> Vec<f32> {
     let n = unary.len() / classes;
@@ -260,6 +270,10 @@ impl<'a, const V: usize> Step<'a, V> {
         let mut k = 0;
         while k + 8 <= count {
             let i0 = first + k;
+            // The next group's energies, brought in while these eight pixels' messages are sliced: in a profile at
+            // 640×480 a fifth of this function's samples sat on their loads, which the hardware prefetcher had
+            // not started in time.
+            simd::prefetch(unary.values(), (i0 + 8) * l, 8 * l);
             let mut columns = if let Some(a) = self.potts {
                 let mut rows = self.pairwise_potts8(i0, a);
                 if let Energies::Interleaved(u) = unary {
