@@ -70,6 +70,9 @@ const PIXELS_PER_TASK: usize = 4096;
 /// Points per parallel task of the generic filter's blur and slice.
 const SLICE_BLOCK: usize = 512;
 
+/// Points per block of [`Lattice::touched_points`].
+const RANGE_BLOCK: usize = 1024;
+
 /// A pixel's `K_ii = α Σ_{r ≤ s} b_r b_s P_rs` from its barycentric weights `b` (d + 1) and its simplex's path
 /// weights `paths` in block order: for each vertex r its own paths, then the paths between r and each later vertex
 /// s (both ways).
@@ -187,6 +190,8 @@ pub struct Lattice {
     step_axis: Vec<u8>,
     /// Blur neighbours: for axis j and point p, `[n1, n2]` at `j * m + p` (NONE where the lattice has no point).
     neighbours: Vec<[u32; 2]>,
+    /// For each block of [`RANGE_BLOCK`] points: the lowest and highest lattice point its simplices touch.
+    block_ranges: Vec<(u32, u32)>,
 }
 
 impl Lattice {
@@ -277,7 +282,11 @@ impl Lattice {
                 }
             }
         });
-        Ok(Lattice { d, n, m, vertex, weight, step_axis, neighbours })
+        let block_ranges = vertex
+            .par_chunks(RANGE_BLOCK * v)
+            .map(|block| block.iter().fold((u32::MAX, 0), |(lo, hi), &p| (lo.min(p), hi.max(p))))
+            .collect();
+        Ok(Lattice { d, n, m, vertex, weight, step_axis, neighbours, block_ranges })
     }
 
     /// Number of points filtered.
@@ -293,6 +302,17 @@ impl Lattice {
     /// Number of lattice points.
     pub fn lattice_points(&self) -> usize {
         self.m
+    }
+
+    /// The lattice points that the simplices of `points` can touch: a range that holds them all (whole blocks of
+    /// [`RANGE_BLOCK`] points are looked at, so it may hold a few more).
+    pub(crate) fn touched_points(&self, points: std::ops::Range<usize>) -> std::ops::Range<usize> {
+        if points.is_empty() {
+            return 0..0;
+        }
+        let blocks = &self.block_ranges[points.start / RANGE_BLOCK..=(points.end - 1) / RANGE_BLOCK];
+        let (lo, hi) = blocks.iter().fold((u32::MAX, 0), |(lo, hi), &(l, h)| (lo.min(l), hi.max(h)));
+        lo as usize..hi as usize + 1
     }
 
     /// Feature dimension.

@@ -6,7 +6,7 @@
 use rayon::prelude::*;
 use wide::f32x8;
 
-use super::{slice_alpha, sum_partials, Lattice, Scaling, NONE};
+use super::{slice_alpha, Lattice, Scaling, NONE};
 use crate::simd::{axpy_row, half, load_row_masked, Row, Rows};
 
 /// Lattice points per parallel task of a blur step.
@@ -32,23 +32,28 @@ impl Lattice {
         workspace: &mut PaddedWorkspace,
     ) {
         let (d, m, n) = (self.d, self.m, self.n);
-        // Each thread splats its pixels into its own buffer, as the generic filter does.
+        // Each thread splats its pixels into its own buffer, as the generic filter does, but only over the lattice
+        // points its pixels touch: the points are numbered in the order the image's rows first reach them, so a
+        // band of rows touches a band of points, and two threads' buffers at 640×480 cover 1.2 (appearance) and
+        // 1.0 (smoothness) lattices instead of two, which is as much less to zero and to add up.
         let parts = rayon::current_num_threads().max(1);
         let chunk = n.div_ceil(parts);
+        // Both ends clamped: with more threads than the image has chunks of points, the last ones are empty.
+        let points = |t: usize| (t * chunk).min(n)..((t + 1) * chunk).min(n);
+        let touched: Vec<_> = (0..parts).map(|t| self.touched_points(points(t))).collect();
         workspace.partial.resize_with(parts, Vec::new);
-        workspace.partial.par_iter_mut().enumerate().for_each(|(t, buffer)| {
+        workspace.partial.par_iter_mut().zip(&touched).enumerate().for_each(|(t, (buffer, touched))| {
             buffer.clear();
-            buffer.resize(m * V, f32x8::ZERO);
+            buffer.resize(touched.len() * V, f32x8::ZERO);
             let rows = buffer.as_chunks_mut::<V>().0;
-            // Both ends clamped: with more threads than the image has chunks of points, the last ones are empty.
-            let points = (t * chunk).min(n)..((t + 1) * chunk).min(n);
+            let first = touched.start;
             // The storage dispatched once per thread, not per row.
             match q {
                 Rows::F32 { values, classes } => with_simplex_size!(d, _D, R => self.splat_points::<V, R>(
-                    |i| load_row_masked::<V>(values, i * classes, tail), input_scale, points, rows
+                    |i| load_row_masked::<V>(values, i * classes, tail), input_scale, points(t), first, rows
                 )),
                 Rows::Half(half_rows) => with_simplex_size!(d, _D, R => self.splat_points::<V, R>(
-                    |i| half::load_row::<V>(half_rows, i), input_scale, points, rows
+                    |i| half::load_row::<V>(half_rows, i), input_scale, points(t), first, rows
                 )),
             }
         });
@@ -56,9 +61,10 @@ impl Lattice {
         workspace.next.resize(m * V, f32x8::ZERO);
         let (mut values, mut next) = (std::mem::take(&mut workspace.values), std::mem::take(&mut workspace.next));
         match workspace.partial.as_mut_slice() {
-            // One thread's buffer is the sum: swapped in, not copied (it is zeroed again before its next splat).
-            [only] => std::mem::swap(&mut values, only),
-            partial => sum_partials(&mut values, partial),
+            // One thread's buffer over every point is the sum: swapped in, not copied (it is zeroed again before
+            // its next splat).
+            [only] if touched[0] == (0..m) => std::mem::swap(&mut values, only),
+            partial => sum_touched::<V>(&mut values, partial, &touched),
         }
         let half = f32x8::splat(0.5);
         for j in 0..=d {
@@ -89,14 +95,16 @@ impl Lattice {
         workspace.alpha = slice_alpha(d) as f32;
     }
 
-    /// Splats `points` into `rows`, each through its `R` simplex vertices (0: d + 1 found at run time). With
-    /// `R` a constant the vertex loop unrolls, without bounds checks on the vertex and weight slices.
+    /// Splats `points` into `rows` (lattice points `first..`), each through its `R` simplex vertices (0: d + 1
+    /// found at run time). With `R` a constant the vertex loop unrolls, without bounds checks on the vertex and
+    /// weight slices.
     #[inline(always)]
     fn splat_points<const V: usize, const R: usize>(
         &self,
         q: impl Fn(usize) -> Row<V>,
         input_scale: Option<&[f32]>,
         points: std::ops::Range<usize>,
+        first: usize,
         rows: &mut [Row<V>],
     ) {
         let r = if R == 0 { self.d + 1 } else { R };
@@ -106,7 +114,7 @@ impl Lattice {
             let x = q(i);
             let s = input_scale.map_or(1.0, |f| f[i]);
             for (&p, &b) in vertices.iter().zip(weights) {
-                axpy_row(&mut rows[p as usize], b * s, &x);
+                axpy_row(&mut rows[p as usize - first], b * s, &x);
             }
         }
     }
@@ -125,6 +133,46 @@ impl Lattice {
             axpy_row(acc, b * scale, &values[p as usize]);
         }
     }
+}
+
+/// `values` (every lattice point's row) = the sum of the `partial` buffers, buffer t holding the rows of lattice
+/// points `touched[t]`; zero where none does. In parallel over blocks of rows; within a block, each stretch
+/// between two range ends has one set of buffers, copied from the first and added from the others.
+fn sum_touched<const V: usize>(values: &mut [f32x8], partial: &[Vec<f32x8>], touched: &[std::ops::Range<usize>]) {
+    let mut ends: Vec<usize> = touched.iter().flat_map(|r| [r.start, r.end]).collect();
+    ends.sort_unstable();
+    ends.dedup();
+    values.as_chunks_mut::<V>().0.par_chunks_mut(BLUR_BLOCK).enumerate().for_each(|(b, block)| {
+        let block_start = b * BLUR_BLOCK;
+        let block_end = block_start + block.len();
+        let mut cuts: Vec<usize> = ends.iter().copied().filter(|&e| e > block_start && e < block_end).collect();
+        cuts.insert(0, block_start);
+        cuts.push(block_end);
+        for stretch in cuts.windows(2) {
+            let (lo, hi) = (stretch[0], stretch[1]);
+            let out = &mut block[lo - block_start..hi - block_start];
+            let mut covered = false;
+            for (buffer, range) in partial.iter().zip(touched) {
+                if range.start > lo || range.end < hi {
+                    continue;
+                }
+                let rows = &buffer.as_chunks::<V>().0[lo - range.start..hi - range.start];
+                if covered {
+                    for (o, row) in out.iter_mut().zip(rows) {
+                        for (a, &v) in o.iter_mut().zip(row) {
+                            *a += v;
+                        }
+                    }
+                } else {
+                    out.copy_from_slice(rows);
+                    covered = true;
+                }
+            }
+            if !covered {
+                out.fill([f32x8::ZERO; V]);
+            }
+        }
+    });
 }
 
 /// A kernel's messages in one mean-field step, after [`Lattice::splat_blur_padded`]: point i's message is
@@ -174,6 +222,83 @@ impl<'a, const V: usize> Slicer<'a, V> {
         }
         for (a, s) in acc.iter_mut().zip(sum) {
             *a += s;
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::simd::tail_mask;
+
+    /// Image-like 5-D features on a 120-pixel-wide grid (smooth, so rows of pixels share lattice points).
+    fn features(n: usize) -> Vec<f32> {
+        let noise = crate::testing::uniform_f32(11, n);
+        (0..n)
+            .flat_map(|i| {
+                let (x, y) = ((i % 120) as f32, (i / 120) as f32);
+                [x / 7.0, y / 7.0, 3.0 * (x / 25.0).sin(), 2.0 * (y / 15.0).cos(), 1.5 * noise[i]]
+            })
+            .collect()
+    }
+
+    #[test]
+    fn touched_points_hold_every_vertex_of_any_range_of_points() {
+        let lattice = Lattice::new(&features(9_000), 5).unwrap();
+        let v = lattice.d + 1;
+        for (start, end) in [(0, 9_000), (0, 1), (1_023, 1_025), (2_500, 6_001), (8_999, 9_000), (4_000, 4_000)] {
+            let range = lattice.touched_points(start..end);
+            for &p in &lattice.vertex[start * v..end * v] {
+                assert!(range.contains(&(p as usize)), "points {start}..{end}: vertex {p} outside {range:?}");
+            }
+        }
+        assert_eq!(lattice.touched_points(0..9_000), 0..lattice.lattice_points());
+    }
+
+    #[test]
+    fn sums_of_buffers_over_overlapping_and_missing_ranges_are_the_plain_sums() {
+        // Three buffers over points 2..9, 5..14 and 14..14 of 16 (points 0, 1, 14 and 15 in none), one vector
+        // per row.
+        let ranges = [2..9, 5..14, 14..14];
+        let value = |t: usize, p: usize| f32x8::splat((10 * t + p) as f32 + 0.25);
+        let partial: Vec<Vec<f32x8>> =
+            ranges.iter().enumerate().map(|(t, r)| r.clone().map(|p| value(t, p)).collect()).collect();
+        let mut values = vec![f32x8::splat(-1.0); 16];
+        sum_touched::<1>(&mut values, &partial, &ranges);
+        for (p, got) in values.iter().enumerate() {
+            let expected = ranges
+                .iter()
+                .enumerate()
+                .filter(|(_, r)| r.contains(&p))
+                .fold(f32x8::ZERO, |acc, (t, _)| acc + value(t, p));
+            assert_eq!(got.to_array(), expected.to_array(), "point {p}");
+        }
+    }
+
+    #[test]
+    fn the_splat_and_blur_agree_on_any_thread_count() {
+        // Each thread sums its own pixels' splats first, so the roundings, not the values, depend on the count.
+        let (n, classes) = (9_000, 11);
+        let lattice = Lattice::new(&features(n), 5).unwrap();
+        let q = crate::testing::uniform_f32(12, n * classes);
+        let scale = crate::testing::uniform_f32(13, n);
+        let run = |threads: usize| {
+            let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
+            let mut workspace = PaddedWorkspace::default();
+            let rows = Rows::F32 { values: &q, classes };
+            pool.install(|| {
+                lattice.splat_blur_padded::<2>(rows, tail_mask::<2>(classes), Some(&scale), &mut workspace)
+            });
+            workspace.values.iter().flat_map(|v| v.to_array()).collect::<Vec<f32>>()
+        };
+        let one = run(1);
+        let largest = one.iter().fold(0f32, |m, v| m.max(v.abs()));
+        assert!(largest > 0.0);
+        for threads in [2, 3, 5] {
+            let other = run(threads);
+            assert_eq!(other.len(), one.len());
+            let worst = one.iter().zip(&other).fold(0f32, |m, (a, b)| m.max((a - b).abs()));
+            assert!(worst <= 1e-5 * largest, "{threads} threads: differ by {worst} (largest value {largest})");
         }
     }
 }
