@@ -1030,7 +1030,7 @@ fn vertex_keys<const W: usize>(mut lanes: [u16; MAX_DIM], d: usize, steps: &[u8]
         // One pass over all the lanes, the step's taken off where the lane number matches (an axis of d, the
         // implied coordinate, matches none), so the lanes stay in a vector register. Taking it off the one lane
         // in place (`lanes[axis] -= d + 1`) was a 16-bit store that the next key's 64-bit loads could not take
-        // from the store buffer: a stall per vertex, 15 % of building the appearance lattice at 640×480.
+        // from the store buffer: a stall per vertex, 10–20 % of building the appearance lattice at 640×480.
         let axis = step as usize;
         for k in 0..MAX_DIM {
             let step_lane = if k == axis && k < d { back } else { 0 };
@@ -1044,7 +1044,7 @@ mod tests {
     use super::*;
 
     /// Image-like 5-D features on a 200-pixel-wide grid: smooth (neighbours share simplices) plus noise.
-    fn features(n: usize) -> Vec<f32> {
+    pub(super) fn features(n: usize) -> Vec<f32> {
         let noise = crate::testing::uniform_f32(7, n);
         (0..n)
             .flat_map(|i| {

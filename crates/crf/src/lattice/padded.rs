@@ -228,19 +228,9 @@ impl<'a, const V: usize> Slicer<'a, V> {
 
 #[cfg(test)]
 mod tests {
+    use super::super::tests::features;
     use super::*;
     use crate::simd::tail_mask;
-
-    /// Image-like 5-D features on a 120-pixel-wide grid (smooth, so rows of pixels share lattice points).
-    fn features(n: usize) -> Vec<f32> {
-        let noise = crate::testing::uniform_f32(11, n);
-        (0..n)
-            .flat_map(|i| {
-                let (x, y) = ((i % 120) as f32, (i / 120) as f32);
-                [x / 7.0, y / 7.0, 3.0 * (x / 25.0).sin(), 2.0 * (y / 15.0).cos(), 1.5 * noise[i]]
-            })
-            .collect()
-    }
 
     #[test]
     fn touched_points_hold_every_vertex_of_any_range_of_points() {
