@@ -576,7 +576,7 @@ impl Lattice {
             })
             .collect();
         let (mut values, mut next) = (vec![0f32; m], vec![0f32; m]);
-        sum_partials(&mut values, &partial);
+        sum_partials(&mut values, &partial, &whole(m, partial.len()));
         for j in 0..=d {
             let neighbours = &self.neighbours[j * m..(j + 1) * m];
             next.par_chunks_mut(SLICE_BLOCK).zip(neighbours.par_chunks(SLICE_BLOCK)).enumerate().for_each(
@@ -700,7 +700,7 @@ impl Lattice {
         workspace.a.resize(m * c, T::ZERO);
         workspace.b.resize(m * c, T::ZERO);
         let (mut values, mut next) = (std::mem::take(&mut workspace.a), std::mem::take(&mut workspace.b));
-        sum_partials(&mut values, &workspace.partial);
+        sum_partials(&mut values, &workspace.partial, &whole(m * c, workspace.partial.len()));
         let half = T::from_f64(0.5);
         for step in 0..=d {
             let j = if reverse { d - step } else { step };
@@ -814,17 +814,43 @@ impl<T> Workspace<T> {
     }
 }
 
-/// `values = Σ partial` (the threads' splat buffers, each as long as `values`), in parallel blocks.
-fn sum_partials<E: Copy + Send + Sync + std::ops::AddAssign>(values: &mut [E], partial: &[Vec<E>]) {
-    values.par_chunks_mut(4096).enumerate().for_each(|(k, v)| {
-        let (offset, len) = (k * 4096, v.len());
-        v.copy_from_slice(&partial[0][offset..offset + len]);
-        for other in &partial[1..] {
-            for (a, &b) in v.iter_mut().zip(&other[offset..offset + len]) {
-                *a += b;
+/// `values = Σ partial`: the threads' splat buffers, buffer t holding `values[touched[t]]` (zero where no buffer
+/// does). In parallel blocks; within a block, each stretch between two range ends has one set of buffers, copied
+/// from the first and added from the others in order (where every buffer spans all values: `partial[0] +
+/// partial[1] + …`).
+fn sum_partials<E>(values: &mut [E], partial: &[Vec<E>], touched: &[std::ops::Range<usize>])
+where
+    E: Copy + Default + Send + Sync + std::ops::AddAssign,
+{
+    let mut ends: Vec<usize> = touched.iter().flat_map(|r| [r.start, r.end]).collect();
+    ends.sort_unstable();
+    ends.dedup();
+    values.par_chunks_mut(4096).enumerate().for_each(|(k, block)| {
+        let block_start = k * 4096;
+        let block_end = block_start + block.len();
+        let mut cuts = vec![block_start];
+        cuts.extend(ends.iter().copied().filter(|&e| e > block_start && e < block_end));
+        cuts.push(block_end);
+        for stretch in cuts.windows(2) {
+            let (lo, hi) = (stretch[0], stretch[1]);
+            let out = &mut block[lo - block_start..hi - block_start];
+            let mut covering = partial.iter().zip(touched).filter(|(_, r)| r.start <= lo && r.end >= hi);
+            match covering.next() {
+                Some((first, range)) => out.copy_from_slice(&first[lo - range.start..hi - range.start]),
+                None => out.fill(E::default()),
+            }
+            for (other, range) in covering {
+                for (a, &b) in out.iter_mut().zip(&other[lo - range.start..hi - range.start]) {
+                    *a += b;
+                }
             }
         }
     });
+}
+
+/// Every buffer spanning all `len` values, for [`sum_partials`].
+fn whole(len: usize, buffers: usize) -> Vec<std::ops::Range<usize>> {
+    vec![0..len; buffers]
 }
 
 /// `out += w · x` for `C` values (0: as many as `out` has). With `C` fixed, `x` is copied to a local first: the

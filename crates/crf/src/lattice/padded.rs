@@ -6,7 +6,7 @@
 use rayon::prelude::*;
 use wide::f32x8;
 
-use super::{slice_alpha, Lattice, Scaling, NONE};
+use super::{slice_alpha, sum_partials, Lattice, Scaling, NONE};
 use crate::simd::{axpy_row, half, load_row_masked, Row, Rows};
 
 /// Lattice points per parallel task of a blur step.
@@ -64,7 +64,10 @@ impl Lattice {
             // One thread's buffer over every point is the sum: swapped in, not copied (it is zeroed again before
             // its next splat).
             [only] if touched[0] == (0..m) => std::mem::swap(&mut values, only),
-            partial => sum_touched::<V>(&mut values, partial, &touched),
+            partial => {
+                let in_vectors: Vec<_> = touched.iter().map(|r| r.start * V..r.end * V).collect();
+                sum_partials(&mut values, partial, &in_vectors)
+            }
         }
         let half = f32x8::splat(0.5);
         for j in 0..=d {
@@ -133,46 +136,6 @@ impl Lattice {
             axpy_row(acc, b * scale, &values[p as usize]);
         }
     }
-}
-
-/// `values` (every lattice point's row) = the sum of the `partial` buffers, buffer t holding the rows of lattice
-/// points `touched[t]`; zero where none does. In parallel over blocks of rows; within a block, each stretch
-/// between two range ends has one set of buffers, copied from the first and added from the others.
-fn sum_touched<const V: usize>(values: &mut [f32x8], partial: &[Vec<f32x8>], touched: &[std::ops::Range<usize>]) {
-    let mut ends: Vec<usize> = touched.iter().flat_map(|r| [r.start, r.end]).collect();
-    ends.sort_unstable();
-    ends.dedup();
-    values.as_chunks_mut::<V>().0.par_chunks_mut(BLUR_BLOCK).enumerate().for_each(|(b, block)| {
-        let block_start = b * BLUR_BLOCK;
-        let block_end = block_start + block.len();
-        let mut cuts: Vec<usize> = ends.iter().copied().filter(|&e| e > block_start && e < block_end).collect();
-        cuts.insert(0, block_start);
-        cuts.push(block_end);
-        for stretch in cuts.windows(2) {
-            let (lo, hi) = (stretch[0], stretch[1]);
-            let out = &mut block[lo - block_start..hi - block_start];
-            let mut covered = false;
-            for (buffer, range) in partial.iter().zip(touched) {
-                if range.start > lo || range.end < hi {
-                    continue;
-                }
-                let rows = &buffer.as_chunks::<V>().0[lo - range.start..hi - range.start];
-                if covered {
-                    for (o, row) in out.iter_mut().zip(rows) {
-                        for (a, &v) in o.iter_mut().zip(row) {
-                            *a += v;
-                        }
-                    }
-                } else {
-                    out.copy_from_slice(rows);
-                    covered = true;
-                }
-            }
-            if !covered {
-                out.fill([f32x8::ZERO; V]);
-            }
-        }
-    });
 }
 
 /// A kernel's messages in one mean-field step, after [`Lattice::splat_blur_padded`]: point i's message is
@@ -254,7 +217,7 @@ mod tests {
         let partial: Vec<Vec<f32x8>> =
             ranges.iter().enumerate().map(|(t, r)| r.clone().map(|p| value(t, p)).collect()).collect();
         let mut values = vec![f32x8::splat(-1.0); 16];
-        sum_touched::<1>(&mut values, &partial, &ranges);
+        sum_partials(&mut values, &partial, &ranges);
         for (p, got) in values.iter().enumerate() {
             let expected = ranges
                 .iter()
